@@ -136,3 +136,12 @@ def test_layers_validation(mean):
 def test_required_files_present(template):
     for name in REQUIRED_FILES:
         assert (template.path / name).is_file()
+
+
+def test_ascii_ply_is_read(tmp_path):
+    p = tmp_path / "tri.ply"
+    p.write_text("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+                 "property float z\nelement face 1\nproperty list uchar int vertex_indices\n"
+                 "end_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n")
+    m = read_mesh(p)
+    assert m.vertices.shape == (4, 3) and m.faces.tolist() == [[0, 1, 2], [0, 2, 3]]

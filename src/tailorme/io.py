@@ -2,7 +2,7 @@
 
 Formats (../shared/docs/reference-viewer.md, section 2.2):
 
-* OFF / OBJ / PLY (ASCII) triangle meshes, read to ``(n, 3) float64`` vertices and
+* OFF / OBJ / PLY (ASCII or binary little-endian; written binary) triangle meshes, read to ``(n, 3) float64`` vertices and
   ``(m, 3) int64`` faces. OBJ ``o`` groups are kept as named parts.
 * ``.sel``: one 0-based vertex index per line, no header; CRLF tolerated; lines that are not
   integers are skipped.
@@ -183,36 +183,76 @@ def _parse_obj(path: Path, text: str) -> Mesh:
     return Mesh(v, faces, tuple(parts))
 
 
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",
+              "int16": "i2", "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4",
+              "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
+              "float64": "f8"}
+
+
 def _parse_ply(path: Path, data: bytes) -> Mesh:
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
         raise MeshFormatError(f"{path}: not a PLY file")
+    body = data[data.index(b"\n", end) + 1:]
     header = data[:end].decode("ascii", "replace").splitlines()
-    if not any(h.strip() == "format ascii 1.0" for h in header):
-        raise MeshFormatError(f"{path}: only ASCII PLY is supported")
-    counts, vprops, current = {}, [], None
+    fmt = next((h.split()[1] for h in header if h.startswith("format")), "")
+    elements, current = [], None  # (name, count, [(prop, dtype) or (prop, count_t, item_t)])
     for h in header:
         parts = h.split()
         if parts[:1] == ["element"]:
-            current = parts[1]
-            counts[current] = int(parts[2])
-        elif parts[:1] == ["property"] and current == "vertex":
-            vprops.append(parts[-1])
-    lines = data[end + len(b"end_header") :].decode("ascii", "replace").split("\n")
-    lines = [ln for ln in lines if ln.strip()]
-    nv, nf = counts.get("vertex", 0), counts.get("face", 0)
+            current = (parts[1], int(parts[2]), [])
+            elements.append(current)
+        elif parts[:1] == ["property"] and current is not None:
+            current[2].append(tuple(parts[1:]))
     try:
-        cols = [vprops.index(c) for c in ("x", "y", "z")]
-        rows = np.array([ln.split() for ln in lines[:nv]], dtype=np.float64)
-        verts = rows[:, cols] if nv else np.zeros((0, 3))
-        polys = [[int(x) for x in ln.split()[1:]] for ln in lines[nv : nv + nf]]
-    except (ValueError, IndexError) as exc:
+        if fmt == "ascii":
+            return _ply_ascii(path, body.decode("ascii", "replace"), elements)
+        if fmt == "binary_little_endian":
+            return _ply_binary(path, body, elements)
+    except (ValueError, IndexError, KeyError) as exc:
         raise MeshFormatError(f"{path}: malformed PLY ({exc})") from None
-    return Mesh(verts, _triangulate(path, polys))
+    raise MeshFormatError(f"{path}: unsupported PLY format {fmt!r}")
+
+
+def _ply_ascii(path: Path, text: str, elements) -> Mesh:
+    lines = [ln for ln in text.split("\n") if ln.strip()]
+    verts, faces, k = np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), 0
+    for name, count, props in elements:
+        rows = lines[k:k + count]
+        k += count
+        if name == "vertex":
+            names = [p[-1] for p in props]
+            arr = np.array([r.split() for r in rows], dtype=np.float64).reshape(count, -1)
+            verts = arr[:, [names.index(c) for c in "xyz"]]
+        elif name == "face":
+            faces = _triangulate(path, [[int(x) for x in r.split()[1:]] for r in rows])
+    return Mesh(verts, faces)
+
+
+def _ply_binary(path: Path, body: bytes, elements) -> Mesh:
+    verts, faces, off = np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), 0
+    for name, count, props in elements:
+        if all(p[0] != "list" for p in props):
+            dt = np.dtype([(p[-1], "<" + _PLY_TYPES[p[0]]) for p in props])
+            arr = np.frombuffer(body, dtype=dt, count=count, offset=off)
+            off += dt.itemsize * count
+            if name == "vertex":
+                verts = np.stack([arr[c].astype(np.float64) for c in "xyz"], axis=1)
+        elif name == "face" and len(props) == 1:
+            ct, it = _PLY_TYPES[props[0][1]], _PLY_TYPES[props[0][2]]
+            dt = np.dtype([("n", "<" + ct), ("v", "<" + it, (3,))])
+            arr = np.frombuffer(body, dtype=dt, count=count, offset=off)
+            if count and not (arr["n"] == 3).all():
+                raise MeshFormatError(f"{path}: binary PLY faces must be triangles")
+            faces = arr["v"].astype(np.int64)
+            off += dt.itemsize * count
+        else:
+            raise MeshFormatError(f"{path}: unsupported PLY element {name!r}")
+    return Mesh(verts, faces)
 
 
 def read_mesh(path: str | os.PathLike) -> Mesh:
-    """Read an OFF, OBJ or ASCII PLY triangle mesh (polygons are fan-triangulated)."""
+    """Read an OFF, OBJ or PLY (ASCII or binary) triangle mesh; polygons are fan-triangulated."""
     path = Path(path)
     if not path.is_file():
         raise MeshFormatError(f"{path}: no such file")
@@ -232,12 +272,14 @@ def read_mesh(path: str | os.PathLike) -> Mesh:
 
 def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
                parts: tuple[tuple[str, int, int], ...] = ()) -> Path:
-    """Write an OFF, OBJ or ASCII PLY mesh atomically; OBJ keeps ``parts`` as ``o`` groups."""
+    """Write an OFF, OBJ or binary PLY mesh atomically; OBJ keeps ``parts`` as ``o`` groups."""
     path = Path(path)
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     suffix = path.suffix.lower()
-    vtxt = "\n".join(f"{a:.9g} {b:.9g} {c:.9g}" for a, b, c in v)
+    if suffix not in MESH_SUFFIXES:
+        raise MeshFormatError(f"{path}: unknown mesh format {suffix!r} (use .off, .obj or .ply)")
+    vtxt = "" if suffix == ".ply" else "\n".join(f"{a:.9g} {b:.9g} {c:.9g}" for a, b, c in v)
     if suffix == ".off":
         ftxt = "\n".join(f"3 {a} {b} {c}" for a, b, c in f)
         text = f"OFF\n{len(v)} {len(f)} 0\n{vtxt}\n{ftxt}\n"
@@ -249,12 +291,16 @@ def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
             chunks.append(f"o {name}")
             chunks.append("\n".join(f"f {x + 1} {y + 1} {z + 1}" for x, y, z in f[a:b]))
         text = "\n".join(chunks) + "\n"
-    elif suffix == ".ply":
-        ftxt = "\n".join(f"3 {a} {b} {c}" for a, b, c in f)
-        text = ("ply\nformat ascii 1.0\n"
-                f"element vertex {len(v)}\nproperty double x\nproperty double y\nproperty double z\n"
-                f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
-                f"{vtxt}\n{ftxt}\n")
+    elif suffix == ".ply":  # binary little-endian, double precision: exact and fast
+        head = ("ply\nformat binary_little_endian 1.0\n"
+                f"element vertex {len(v)}\nproperty double x\nproperty double y\n"
+                f"property double z\nelement face {len(f)}\n"
+                "property list uchar int vertex_indices\nend_header\n").encode()
+        fr = np.zeros(len(f), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+        fr["n"], fr["v"] = 3, f
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(head + v.astype("<f8").tobytes() + fr.tobytes())
+        return path
     else:
         raise MeshFormatError(f"{path}: unknown mesh format {suffix!r} (use .off, .obj or .ply)")
     write_text_atomic(path, text)

@@ -1,0 +1,84 @@
+"""The CLI, run as a user runs it: a subprocess of the installed entry point."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tailorme.io import read_mesh, write_mesh
+
+
+def run(*args, env=None, cwd=None):
+    e = dict(os.environ)
+    e.update(env or {})
+    return subprocess.run([sys.executable, "-m", "tailorme.cli", *map(str, args)],
+                          capture_output=True, text=True, env=e, cwd=cwd, timeout=300)
+
+
+def one_line_error(res, *words):
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("tailorme: error:"), res.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+    assert "Traceback" not in res.stderr
+
+
+def test_demo_writes_meshes_picture_and_table(tmp_path):
+    out = tmp_path / "demo"
+    res = run("demo", "-o", out)
+    assert res.returncode == 0, res.stderr
+    for word in ("torso_length", "waist", "hip", "before mm", "after mm"):
+        assert word in res.stdout
+    skin = read_mesh(out / "mean_tissue_on_female_skeleton_skin.obj")
+    assert skin.vertices.shape == (23752, 3)
+    assert read_mesh(out / "mean_tissue_on_scaled_skeleton_wrap.obj").vertices.shape == (13391, 3)
+    assert (out / "demo.png").stat().st_size > 50_000
+    summary = json.loads((out / "demo.json").read_text())
+    female = summary["measurements_m"]["mean_tissue_on_female_skeleton"]
+    assert female["leg_length"] > summary["measurements_m"]["mean"]["leg_length"]
+    assert summary["inverted_tets"]["mean_tissue_on_female_skeleton"] <= summary["inverted_tets"]["mean"]
+
+
+def test_measure_prints_table_and_json(tmp_path, template, mean):
+    skin = write_mesh(tmp_path / "skin.ply", mean.skin, template.skin_faces)
+    wrap = write_mesh(tmp_path / "wrap.obj", mean.full_wrap(template), template.skin_faces)
+    res = run("measure", skin, "--wrap", wrap, "--json", tmp_path / "m.json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "m.json").read_text())
+    assert set(doc["measurements"]) == {"torso_length", "arm_length", "leg_length", "chest",
+                                        "waist", "abdomen", "hip"}
+    assert 0.6 < doc["measurements"]["waist"] < 1.2
+    # girths need only the skin
+    res = run("measure", skin)
+    assert res.returncode == 0 and "chest" in res.stdout and "arm_length" not in res.stdout
+
+
+def test_wrong_vertex_count_is_one_line_exit_2(tmp_path, template, mean):
+    bad = write_mesh(tmp_path / "bad.off", mean.skin[:-1], np.zeros((0, 3), dtype=int))
+    res = run("measure", bad, "--json", tmp_path / "m.json")
+    one_line_error(res, "bad.off", "23751", "23752")
+    assert not (tmp_path / "m.json").exists()
+
+
+def test_nan_and_millimetres_are_named(tmp_path, template, mean):
+    skin = mean.skin.copy()
+    skin[10] = np.nan
+    one_line_error(run("measure", write_mesh(tmp_path / "nan.ply", skin, template.skin_faces)),
+                   "nan.ply", "NaN")
+    mm = write_mesh(tmp_path / "mm.ply", mean.skin * 1000, template.skin_faces)
+    one_line_error(run("measure", mm), "mm.ply", "millimetres")
+    one_line_error(run("measure", tmp_path / "missing.obj"), "missing.obj")
+
+
+def test_missing_template_is_one_line_exit_2(tmp_path):
+    res = run("measure", tmp_path / "x.obj", env={"TAILORME_TEMPLATE": str(tmp_path / "none")})
+    one_line_error(res, "template folder", "mbotsch/TailorMe")
+
+
+def test_bad_format_option(tmp_path):
+    one_line_error(run("demo", "-o", tmp_path / "d", "--format", "stl"), "stl")
+    assert not (tmp_path / "d").exists()
