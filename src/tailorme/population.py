@@ -182,3 +182,78 @@ def load_folder(folder: str | os.PathLike, template: Template, sex: str | None =
             if sid in info and info[sid].get("measurements")}
     pop = Population(sex, subjects, meas, dict(doc.get("meta", {})))
     return pop, FolderReport(tuple(good), rejected)
+
+
+# --------------------------------------------------------------------------------------------
+# statistics of a population
+
+#: Body density used for mass and BMI, kg/m^3 (Anny's Anthropometry uses 980).
+BODY_DENSITY = 980.0
+
+
+def body_volume(skins: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(B,) enclosed volume of closed (B, n, 3) skins, m^3 (divergence theorem)."""
+    s = np.asarray(skins, dtype=np.float64)
+    a, b, c = s[:, faces[:, 0]], s[:, faces[:, 1]], s[:, faces[:, 2]]
+    return np.einsum("bij,bij->b", a, np.cross(b, c)) / 6.0
+
+
+def stature_stats(skins: np.ndarray, template: Template) -> dict[str, np.ndarray]:
+    """Stature (m), mass (kg, density 980) and BMI of (B, 23752, 3) skins."""
+    s = np.asarray(skins)
+    height = np.ptp(s[:, :, 1], axis=1)
+    mass = body_volume(s, template.skin_faces) * BODY_DENSITY
+    return {"stature": height, "mass": mass, "bmi": mass / height ** 2}
+
+
+def population_values(pop: Population, template: Template) -> dict[str, np.ndarray]:
+    """(n,) stature, mass, BMI, waist-to-height ratio and the seven measurements per subject."""
+    from .measure import measure_batch
+
+    skins = np.stack([s.layers.skin for s in pop])
+    wraps = np.stack([s.layers.wrap for s in pop])
+    values = dict(stature_stats(skins, template))
+    values.update(measure_batch(wraps, skins, template))
+    values["waist_to_height"] = values["waist"] / values["stature"]
+    return values
+
+
+def describe(pop: Population, template: Template) -> dict:
+    """Mean, sd, min, max of :func:`population_values` (metres, kg) and split sizes."""
+    values = population_values(pop, template)
+
+    def stats(v):
+        v = np.asarray(v, dtype=np.float64)
+        return {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+                "min": float(v.min()), "max": float(v.max())}
+
+    out = {"sex": pop.sex, "n": len(pop),
+           "splits": {name: len(pop.split(name)) for name in SPLITS},
+           "all": {k: stats(v) for k, v in values.items()}}
+    return out
+
+
+def summary_figure(pop: Population, template: Template, path: str | os.PathLike) -> Path:
+    """PNG with histograms of stature, BMI, WHtR and the seven measurements (mm)."""
+    from matplotlib.figure import Figure
+
+    from .io import atomic_path
+
+    values = population_values(pop, template)
+    names = ["stature", "bmi", "waist_to_height", "torso_length", "arm_length", "leg_length",
+             "chest", "waist", "abdomen", "hip"]
+    fig = Figure(figsize=(15, 6), dpi=100)
+    for k, name in enumerate(names):
+        ax = fig.add_subplot(2, 5, k + 1)
+        v = np.asarray(values[name])
+        scale, unit = (1000.0, "mm") if name not in ("bmi", "waist_to_height") else (1.0, "")
+        ax.hist(v * scale, bins=20, color="#8a7fb0")
+        ax.set_title(f"{name}\n{np.mean(v) * scale:.1f} +- {np.std(v) * scale:.1f} {unit}",
+                     fontsize=9)
+        ax.tick_params(labelsize=7)
+    fig.suptitle(f"{pop.sex} population, n = {len(pop)}")
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    return path
