@@ -1,0 +1,240 @@
+"""Layer intersection detection and resolution (paper section 5.2, tailorme.collision)."""
+
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from tailorme import collision as C
+from tailorme.errors import InvalidInputError
+from tailorme.geometry import vertex_normals
+from tailorme.layers import Layers
+
+
+# --- small meshes -------------------------------------------------------------------------
+
+def icosphere(sub, r=1.0, center=(0.0, 0.0, 0.0)):
+    """Outward-oriented icosphere: (V, F)."""
+    t = (1 + 5 ** 0.5) / 2
+    v = [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t],
+         [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]
+    f = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
+         [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
+    v = [np.array(p, float) / np.linalg.norm(p) for p in v]
+    for _ in range(sub):
+        mid, nf = {}, []
+
+        def m(a, b):
+            key = (min(a, b), max(a, b))
+            if key not in mid:
+                p = v[a] + v[b]
+                v.append(p / np.linalg.norm(p))
+                mid[key] = len(v) - 1
+            return mid[key]
+
+        for a, b, c in f:
+            ab, bc, ca = m(a, b), m(b, c), m(c, a)
+            nf += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
+        f = nf
+    return np.array(v) * r + np.asarray(center), np.array(f, dtype=np.int64)
+
+
+def brute_force(V1, F1, V2, F2):
+    i, j = np.meshgrid(np.arange(len(F1)), np.arange(len(F2)), indexing="ij")
+    i, j = i.ravel(), j.ravel()
+    hit = C.triangles_intersect(V1[F1[i]], V2[F2[j]])
+    return {(int(a), int(b)) for a, b in zip(i[hit], j[hit])}
+
+
+T = lambda *p: np.array(p, dtype=float)  # noqa: E731
+A = T([0, 0, 0], [1, 0, 0], [0, 1, 0])
+CASES = {
+    "crossing": (T([0.2, 0.2, -1], [0.2, 0.2, 1], [1, 1, 0.5]), True),
+    "disjoint, parallel": (T([0, 0, 1], [1, 0, 1], [0, 1, 1]), False),
+    "touch at a vertex": (T([0, 0, 0], [-1, 0, 1], [0, -1, 1]), True),
+    "vertex on an edge": (T([0.5, 0, 0], [0.5, -1, 1], [0.5, -1, -1]), True),
+    "coplanar overlapping": (T([0.2, 0.2, 0], [2, 0.2, 0], [0.2, 2, 0]), True),
+    "coplanar disjoint": (T([1, 1, 0], [2, 1, 0], [1, 2, 0]), False),
+    "coplanar touching": (T([0.5, 0.5, 0], [2, 0.5, 0], [0.5, 2, 0]), True),
+    "coplanar contained": (T([0.1, 0.1, 0], [0.3, 0.1, 0], [0.1, 0.3, 0]), True),
+    "edge in plane, outside": (T([2, 0, 0], [3, 0, 0], [2, 0, 1]), False),
+    "edge in plane, crossing": (T([-1, 0.3, 0], [2, 0.3, 0], [0, 0.3, 1]), True),
+    "near miss above": (T([0.2, 0.2, 1e-9], [1, 0.2, 1], [0.2, 1, 1]), False),
+    "pierces the plane outside": (T([2, 2, -1], [2, 2, 1], [3, 3, 0]), False),
+}
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_triangle_triangle_cases(name):
+    B, expected = CASES[name]
+    for P, Q in ((A, B), (B, A), (A[[1, 2, 0]], B[[0, 2, 1]])):  # symmetric, order-free
+        assert C.triangles_intersect(P[None], Q[None])[0] == expected, name
+
+
+@pytest.mark.parametrize("sub1, sub2", [(2, 2), (0, 3)])
+def test_grid_matches_brute_force(sub1, sub2):
+    rng = np.random.default_rng(sub1 + sub2)
+    V1, F1 = icosphere(sub1, 1.0)
+    V2, F2 = icosphere(sub2, 0.8, (0.5, 0.1, 0.05))
+    V1 = V1 + rng.normal(scale=0.01, size=V1.shape)  # break the symmetric coincidences
+    pairs = C.mesh_intersections(V1, F1, V2, F2)
+    ref = brute_force(V1, F1, V2, F2)
+    assert len(ref) > 20
+    assert {tuple(p) for p in pairs.tolist()} == ref
+    assert len(pairs) == len(ref)  # each pair once
+    if sub1 == 0:  # big faces crossing more than 16 small ones exercise the overflow path
+        assert np.bincount(pairs[:, 0]).max() > 16
+
+
+def test_winding_number_icosphere():
+    V, F = icosphere(3, 1.0)
+    rng = np.random.default_rng(0)
+    P = rng.uniform(-1.5, 1.5, size=(4000, 3))
+    r = np.linalg.norm(P, axis=1)
+    P, r = P[np.abs(r - 1) > 0.02], r[np.abs(r - 1) > 0.02]  # away from the facets
+    w = C.winding_number(V, F, P)
+    np.testing.assert_array_equal(w, (r < 1).astype(float))
+    # points exactly on the x = 0 and y = 0 planes hit vertices and edges of the ray grid
+    Q = np.array([[0.0, 0.0, 0.0], [0.0, 0.5, 0.0], [0.5, 0.0, 0.0], [0.0, 0.0, 0.5]])
+    np.testing.assert_array_equal(C.winding_number(V, F, Q), 1.0)
+
+
+# --- the real template --------------------------------------------------------------------
+
+def test_mean_template_is_clean(template):
+    S, W = template.mean_skin, template.mean_wrap
+    C.find_intersections(S, W, template)  # numba: the first call may compile
+    t0 = time.perf_counter()
+    pairs = C.find_intersections(S, W, template)
+    seconds = time.perf_counter() - t0
+    assert pairs.shape == (0, 2)
+    assert C.count_intersections(S, W, template) == 0
+    assert len(C.wrap_outside_skin(S, W, template)) == 0
+    clearance = C.wrap_clearance(S, W, template)
+    assert clearance.max() < -0.0015  # every wrap vertex >= 1.6 mm beneath the skin
+    assert seconds < 1.0
+    # the full wrap meets the skin only inside E (106 pairs, all in the head, where the
+    # shrink is small); pairs at coincident vertices (zero shrink) are not reported
+    full = Layers(W, S).full_wrap(template, shrink=True)
+    fp = C.find_intersections(S, full, template)
+    assert len(fp) > 0 and template.excluded_mask[template.skin_faces[fp[:, 1]]].all()
+
+
+def inflated_wrap(template, amp=0.025):
+    """The mean wrap pushed out along its normals by up to ``amp`` around the waist."""
+    W = template.mean_wrap
+    n = vertex_normals(W, template.wrap_faces)
+    w = (np.clip(1 - np.abs(W[:, 1] - 1.075) / 0.075, 0, 1)
+         * np.clip((0.2 - np.abs(W[:, 0])) / 0.05, 0, 1))
+    return W + amp * (np.sin(w * np.pi / 2) ** 2)[:, None] * n
+
+
+@pytest.fixture(scope="module")
+def colliding(template):
+    W = inflated_wrap(template)
+    pairs = C.find_intersections(template.mean_skin, W, template)
+    outside = C.wrap_outside_skin(template.mean_skin, W, template)
+    collided = np.zeros(len(W), bool)
+    collided[template.wrap_faces[pairs[:, 1]].ravel()] = True
+    collided[outside] = True
+    return W, pairs, outside, collided
+
+
+@pytest.fixture(scope="module")
+def resolver(template):
+    return C.CollisionResolver(template)
+
+
+def test_detection_on_colliding_pair(template, colliding):
+    W, pairs, outside, collided = colliding
+    assert len(pairs) > 100 and len(outside) > 50  # both checks see the problem
+    moved = np.linalg.norm(W - template.mean_wrap, axis=1) > 0
+    assert moved[outside].all()  # ... and only where the wrap was pushed
+    assert moved[template.wrap_faces[pairs[:, 1]]].any(axis=1).all()
+    # every outside vertex belongs to a crossing face or is surrounded by outside vertices
+    assert collided.sum() >= len(outside)
+
+
+def _far(points, collided_points, r=0.15):
+    return cKDTree(collided_points).query(points)[0] > r
+
+
+@pytest.fixture(scope="module")
+def wrap_resolved(template, resolver, colliding):
+    skin = template.mean_skin.copy()
+    W = colliding[0].copy()
+    new, report = resolver.resolve_wrap(skin, W)
+    return skin, W, new, report
+
+
+def test_resolve_wrap(template, colliding, wrap_resolved):
+    W0, _, _, collided = colliding
+    skin, W, new, report = wrap_resolved
+    assert skin.tobytes() == template.mean_skin.tobytes()  # the skin is never touched
+    assert W.tobytes() == W0.tobytes()  # nor the input wrap
+    assert report.converged and report.final_intersections == 0 and report.final_outside == 0
+    assert report.initial_intersections > 100
+    assert C.count_intersections(skin, new, template) == 0
+    assert len(C.wrap_outside_skin(skin, new, template)) == 0
+    disp = np.linalg.norm(new - W, axis=1)
+    assert disp[_far(W, W[collided])].max() < 0.0005
+    assert 5.0 < report.max_displacement_mm < 20.0
+    clearance = C.wrap_clearance(skin, new, template)
+    assert clearance[collided].max() < -0.0018  # ~2.5 mm target, 0.5 mm settle tolerance
+    assert clearance.max() < -0.0015  # nothing else was pushed towards the skin
+
+
+def test_resolve_skin(template, resolver, colliding):
+    W0, _, _, collided = colliding
+    skin, W = template.mean_skin.copy(), W0.copy()
+    new, report = resolver.resolve_skin(skin, W)
+    assert W.tobytes() == W0.tobytes() and skin.tobytes() == template.mean_skin.tobytes()
+    assert report.converged and report.initial_intersections > 100
+    assert C.count_intersections(new, W, template) == 0
+    assert len(C.wrap_outside_skin(new, W, template)) == 0
+    np.testing.assert_array_equal(new[template.excluded], skin[template.excluded])  # E fixed
+    disp = new - skin
+    outward = np.einsum("ij,ij->i", disp, vertex_normals(skin, template.skin_faces))
+    moved = np.linalg.norm(disp, axis=1) > 0.002
+    assert moved.sum() > 50 and outward[moved].min() > 0  # the skin moved outwards
+    wrap_on_skin = template.cut_to_full[collided]
+    far = _far(skin, skin[wrap_on_skin])
+    assert np.linalg.norm(disp, axis=1)[far].max() < 0.0005
+    assert C.wrap_clearance(new, W, template)[collided].max() < -0.0012
+
+
+def test_viewer_mode(template, colliding):
+    W = colliding[0]
+    new, report = C.CollisionResolver(template, mode="viewer").resolve_wrap(
+        template.mean_skin, W)
+    assert report.converged and report.iterations <= 10
+    assert C.count_intersections(template.mean_skin, new, template) == 0
+    assert len(C.wrap_outside_skin(template.mean_skin, new, template)) == 0
+
+
+def test_literal_normalisation_drifts(template):
+    """Eq. 9-10 as printed (means over V minus C and C) shift the whole wrap: documented."""
+    W = inflated_wrap(template, 0.015)
+    res = C.CollisionResolver(template, normalize=True, active_rings=None, settle=False)
+    new, report = res.resolve_wrap(template.mean_skin, W)
+    assert report.final_intersections == 0
+    far = _far(W, W[C.wrap_outside_skin(template.mean_skin, W, template)], 0.4)
+    assert np.linalg.norm(new - W, axis=1)[far].min() > 0.001
+
+
+def test_report_and_validation(template, resolver, wrap_resolved):
+    report = wrap_resolved[3]
+    assert isinstance(report, C.CollisionReport) and report.seconds > 0
+    with pytest.raises(AttributeError):
+        report.iterations = 0  # frozen
+    new, clean = resolver.resolve_wrap(template.mean_skin, template.mean_wrap)
+    assert clean.iterations == 0 and clean.vertices_moved == 0
+    np.testing.assert_array_equal(new, template.mean_wrap)
+    with pytest.raises(InvalidInputError):
+        C.find_intersections(template.mean_skin, template.mean_wrap[:100], template)
+    with pytest.raises(InvalidInputError):
+        resolver.resolve_wrap(template.mean_skin[:, :2], template.mean_wrap)
+    with pytest.raises(ValueError):
+        C.CollisionResolver(template, mode="shapeop")
