@@ -6,8 +6,19 @@ would do in a dozen passes over (B, 26552, 6, 3) temporaries.
 
 from __future__ import annotations
 
+import os
+
 import numba as nb
 import numpy as np
+
+# torch brings its own OpenMP runtime; a second busy-waiting OpenMP pool for numba on the same
+# two cores starves both (measured: 230 -> 15 pairs/s next to one busy process). numba's own
+# work-queue pool does not spin.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    nb.config.THREADING_LAYER = "workqueue"
+
+#: Pairs processed together per pass over the prisms: keeps the donors' nodes in cache.
+PAIR_CHUNK = 8
 
 
 @nb.njit(cache=True, inline="always")
@@ -30,7 +41,7 @@ def _frame(x, i0, i1, i2, r):
     r[0, 2], r[1, 2], r[2, 2] = n0, n1, n2
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(cache=True)
 def rotated_prisms(src, dst, pair_i, pair_j, prism_nodes, frames_mu, weights, source_frames,
                    out):
     """Per prism p and pair b: Y = (1 - w_p) R_j R_ref^T x_i + w_p x_j on the prism's 6 nodes.
@@ -41,13 +52,21 @@ def rotated_prisms(src, dst, pair_i, pair_j, prism_nodes, frames_mu, weights, so
     """
     n_p = prism_nodes.shape[0]
     n_b = pair_i.shape[0]
-    for p in nb.prange(n_p):
+    for c0 in range(0, n_b, PAIR_CHUNK):
+        _rotate_chunk(src, dst, pair_i, pair_j, prism_nodes, frames_mu, weights, source_frames,
+                      out, c0, min(n_b, c0 + PAIR_CHUNK))
+
+
+@nb.njit(parallel=True, cache=True)
+def _rotate_chunk(src, dst, pair_i, pair_j, prism_nodes, frames_mu, weights, source_frames,
+                  out, b0, b1):
+    for p in nb.prange(prism_nodes.shape[0]):
         rj = np.empty((3, 3))
         rr = np.empty((3, 3))
         q = np.empty((3, 3))
         w = weights[p]
         a0, a1, a2 = prism_nodes[p, 0], prism_nodes[p, 1], prism_nodes[p, 2]
-        for b in range(n_b):
+        for b in range(b0, b1):
             xi = src[pair_i[b]]
             xj = dst[pair_j[b]]
             _frame(xj, a0, a1, a2, rj)
