@@ -1,0 +1,195 @@
+"""Anny <-> template correspondence (tailorme.correspondence).
+
+The registration is cached in ~/.cache/tailorme (not the per-session test cache), so that it is
+computed once per machine (about a minute on 2 cores, plus Anny's own one-time model build).
+"""
+
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+anny = pytest.importorskip("anny")
+torch = pytest.importorskip("torch")
+
+from tailorme import correspondence as C  # noqa: E402
+
+CACHE = Path.home() / ".cache" / "tailorme"
+SEX = "male"
+
+
+@pytest.fixture(scope="session")
+def corr(template):
+    return C.correspondence(template, SEX, cache_dir=CACHE)
+
+
+def _anny(corr, **phen):
+    model = C.anny_model()
+    p = dict(corr.phenotype, **phen)
+    with torch.no_grad():
+        return C._posed(model, p, corr.pose_tensor())[0].numpy().astype(np.float64)
+
+
+def test_frames_round_trip_and_handedness():
+    x = np.random.default_rng(0).normal(size=(5, 3))
+    assert np.allclose(C.template_to_anny(C.anny_to_template(x)), x)
+    assert np.allclose(C.anny_to_template(np.array([0, -1.0, 0])), [0, 0, 1])  # facing
+    assert np.allclose(C.anny_to_template(np.array([0, 0, 1.0])), [0, 1, 0])  # up
+    assert np.linalg.det(C._FRAME) == pytest.approx(1.0)
+    t = torch.as_tensor(x)
+    assert torch.allclose(C.anny_to_template(t), torch.as_tensor(C.anny_to_template(x)))
+
+
+def test_reference_phenotype_is_adult_and_template_tall(template):
+    for sex, g in (("male", 0.0), ("female", 1.0)):
+        p = C.reference_phenotype(sex)
+        assert p["gender"] == g and p["age"] == pytest.approx(0.8)
+        assert 0.0 < p["height"] < 1.0
+    with pytest.raises(C.InvalidInputError):
+        C.reference_phenotype("other")
+
+
+def test_correspondence_arrays(corr, template):
+    n = template.n_skin
+    assert corr.face_ids.shape == (n,) and corr.barycentrics.shape == (n, 3)
+    assert corr.offsets.shape == (n,) and corr.pose.shape == (104, 4, 4)
+    assert np.allclose(corr.barycentrics.sum(1), 1.0)
+    assert corr.face_ids.min() >= 0 and corr.face_ids.max() < len(C._parts(C.anny_model())["faces"])
+    assert template._cache[("anny_corr", SEX)] is corr
+
+
+def test_reference_reproduces_registered_shape(corr, template):
+    skin = C.to_template(corr, _anny(corr), placement=False)
+    d = np.linalg.norm(skin - corr.registered, axis=1)
+    assert d.mean() < 1e-3 and np.percentile(d, 99) < 1e-4
+    # with placement the reference lands where the (height-scaled) template mean is
+    placed = C.to_template(corr, _anny(corr))
+    mean = corr.scale * (template.mean_skin - corr.origin) + corr.origin
+    d = np.linalg.norm(placed - mean, axis=1) * 1e3
+    assert d.mean() == pytest.approx(corr.residuals["registered_vs_mean"]["mean"], rel=1e-3)
+    assert abs(placed[:, 1].min() - mean[:, 1].min()) < 0.02
+
+
+def test_residuals_within_bounds(corr):
+    r = corr.residuals
+    assert r["template_to_anny"]["mean"] < 0.3 and r["template_to_anny"]["p95"] < 1.0
+    assert r["anny_to_template"]["mean"] < 1.0 and r["anny_to_template"]["p95"] < 4.0
+    assert r["max_abs_offset_unmasked_mm"] < 20.0
+    assert r["flipped_vs_mean"] <= 10
+    assert r["mapped_vs_registered"]["mean"] < 0.1
+
+
+def test_other_phenotype_is_clean(corr, template):
+    ref = C.anny_skins(template, SEX, cache_dir=CACHE)[0].astype(np.float64)
+    big = C.anny_skins(template, SEX, {"height": [0.6], "weight": [0.85]}, cache_dir=CACHE)[0]
+    big = big.astype(np.float64)
+    F = template.skin_faces
+    assert np.isfinite(big).all()
+    # watertight: the template topology is closed and no triangle degenerates
+    e = np.sort(F[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    assert (np.unique(e, axis=0, return_counts=True)[1] == 2).all()
+    a, b, c = big[F[:, 0]], big[F[:, 1]], big[F[:, 2]]
+    area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    assert area.min() > 0
+    assert C._flipped(big, ref, F).mean() < 1e-3
+    assert np.ptp(big[:, 1]) > np.ptp(ref[:, 1]) + 0.1  # taller
+
+
+def test_mapping_report_volume_and_height(corr, template):
+    for body in C.mapping_report(template, corr):
+        assert body["flipped_vs_reference"] < 0.001 * len(template.skin_faces)
+        assert abs(body["volume_ratio"] - 1.0) < 0.01
+        assert abs(body["height_skin"] - body["height_anny"]) < 0.01
+        assert body["quality_median"] > 0.7
+
+
+def test_height_tracks_anny(corr, template):
+    heights = np.array([0.15, 0.35, 0.7])
+    skins = C.anny_skins(template, SEX, {"height": heights}, cache_dir=CACHE)
+    model = C.anny_model()
+    with torch.no_grad():
+        V = C._posed(model, dict(corr.phenotype, height=heights), corr.pose_tensor(3), batch=3)
+    body = C._parts(model)["body_v"]
+    anny_h = (V[:, body, 2].max(1).values - V[:, body, 2].min(1).values).numpy()
+    assert np.abs(np.ptp(skins[..., 1], axis=1) - anny_h).max() < 0.01
+
+
+def test_mapping_is_fast(corr):
+    model = C.anny_model()
+    with torch.no_grad():
+        V = C._posed(model, corr.phenotype, corr.pose_tensor(32), batch=32)
+    C.to_template(corr, V[:1])  # compile / load the kernel
+    best = np.inf
+    for _ in range(3):
+        t = time.perf_counter()
+        out = C.to_template(corr, V)
+        best = min(best, time.perf_counter() - t)
+    assert out.shape == (32, 23752, 3) and isinstance(out, torch.Tensor)
+    assert best < 1.0
+
+
+def test_torch_and_numpy_agree(corr):
+    V = _anny(corr)
+    out_t = C.to_template(corr, torch.as_tensor(V, dtype=torch.float32)[None])
+    out_n = C.to_template(corr, V)
+    assert isinstance(out_t, torch.Tensor) and out_t.dtype == torch.float32
+    assert out_t.shape == (1, 23752, 3) and out_n.shape == (23752, 3)
+    assert np.abs(out_t[0].numpy() - out_n).max() < 1e-5
+
+
+def test_bad_input_is_a_clear_error(corr, template):
+    with pytest.raises(C.InvalidInputError):
+        C.to_template(corr, np.zeros((2, 100, 3)))
+    with pytest.raises(C.InvalidInputError):
+        C.anny_skins(template, SEX, {"heigth": [0.5]}, cache_dir=CACHE)
+    with pytest.raises(C.InvalidInputError):
+        C.correspondence(template, "robot")
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated", "wrong_shape"])
+def test_corrupt_cache_is_recomputed(corr, template, tmp_path, monkeypatch, damage):
+    path = C.correspondence_path(template, SEX, tmp_path)
+    C._save(corr, path)
+    if damage == "garbage":
+        path.write_bytes(b"not an npz file")
+    elif damage == "truncated":
+        path.write_bytes(path.read_bytes()[:1000])
+    else:
+        z = dict(np.load(path, allow_pickle=False))
+        z["offsets"] = z["offsets"][:10]
+        with open(path, "wb") as fh:
+            np.savez(fh, **z)
+    calls = []
+    monkeypatch.setattr(C, "_register", lambda t, s, verbose=False: calls.append(s) or corr)
+    saved = template._cache.pop(("anny_corr", SEX))
+    try:
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            got = C.correspondence(template, SEX, cache_dir=tmp_path)
+        assert calls == [SEX] and got is corr
+        assert any("unreadable" in str(x.message) for x in w)
+        template._cache.pop(("anny_corr", SEX))
+        again = C.correspondence(template, SEX, cache_dir=tmp_path)  # rewritten, loads
+        assert np.array_equal(again.face_ids, corr.face_ids) and calls == [SEX]
+    finally:
+        template._cache[("anny_corr", SEX)] = saved
+
+
+@pytest.mark.slow
+def test_local_changes_map(corr, template):
+    skins = C.anny_skins(template, SEX, {"weight": [0.5, 0.5]},
+                         local_changes={"measure-waist-circ-incr": [0.0, 1.0]}, cache_dir=CACHE)
+    assert skins.shape == (2, 23752, 3)
+    assert np.linalg.norm(skins[1] - skins[0], axis=1).max() > 0.005
+
+
+@pytest.mark.slow
+def test_female_correspondence(template):
+    c = C.correspondence(template, "female", cache_dir=CACHE)
+    assert c.residuals["template_to_anny"]["mean"] < 0.3
+    assert c.residuals["anny_to_template"]["p95"] < 4.0
+    for body in C.mapping_report(template, c):
+        assert body["flipped_vs_reference"] < 0.001 * len(template.skin_faces)
+        assert abs(body["volume_ratio"] - 1.0) < 0.01
