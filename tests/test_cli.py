@@ -82,3 +82,26 @@ def test_missing_template_is_one_line_exit_2(tmp_path):
 def test_bad_format_option(tmp_path):
     one_line_error(run("demo", "-o", tmp_path / "d", "--format", "stl"), "stl")
     assert not (tmp_path / "d").exists()
+
+
+def test_population_build_and_stats(tmp_path):
+    pytest.importorskip("anny")
+    from pathlib import Path
+
+    env = {"TAILORME_CORR_CACHE": str(Path.home() / ".cache" / "tailorme")}
+    out = tmp_path / "pop"
+    res = run("population", "build", "--sex", "male", "--n", "2", "--seed", "3", "--out", out,
+              env=env)
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((out / "population.json").read_text())
+    assert doc["sex"] == "male" and len(doc["subjects"]) == 2
+    assert doc["meta"]["pairs_intersecting"] == 0
+    assert (out / "m0000_skin.ply").is_file() and (out / "m0001_wrap.ply").is_file()
+    assert (out / "population.png").stat().st_size > 20_000
+    assert "stature" in res.stdout and "bmi" in res.stdout
+    res = run("population", "stats", out, "--json", tmp_path / "s.json", env=env)
+    assert res.returncode == 0, res.stderr
+    stats = json.loads((tmp_path / "s.json").read_text())
+    assert stats["n"] == 2 and 1.4 < stats["all"]["stature"]["mean"] < 2.1
+    one_line_error(run("population", "build", "--sex", "other", "--n", "2", "--out", out),
+                   "other")

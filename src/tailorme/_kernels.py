@@ -50,7 +50,6 @@ def rotated_prisms(src, dst, pair_i, pair_j, prism_nodes, frames_mu, weights, so
     (P, 6) sample indices (wrap corners, then skin corners); frames_mu (P, 3, 3); weights (P,);
     out (6P, 3B) receives Y with rows (p, slot) and columns (b, coordinate).
     """
-    n_p = prism_nodes.shape[0]
     n_b = pair_i.shape[0]
     for c0 in range(0, n_b, PAIR_CHUNK):
         _rotate_chunk(src, dst, pair_i, pair_j, prism_nodes, frames_mu, weights, source_frames,

@@ -51,6 +51,76 @@ def measure_cmd(skin: Path = typer.Argument(..., help="skin mesh in template top
         write_text_atomic(json_path, json.dumps({"unit": "m", "measurements": values}, indent=2))
 
 
+population_app = typer.Typer(no_args_is_help=True, help="Build and inspect populations.")
+app.add_typer(population_app, name="population")
+
+
+@population_app.command("build")
+def population_build(
+        sex: str = typer.Option(..., "--sex", help="male or female"),
+        n: int = typer.Option(200, "--n", help="number of subjects"),
+        seed: int = typer.Option(0, "--seed", help="random seed (the build is deterministic)"),
+        out: Path = typer.Option(..., "--out", help="output folder"),
+        fmt: str = typer.Option("ply", "--format", help="mesh format: ply, obj or off")):
+    """Generate an open population of skeleton/skin pairs from the Anny body model."""
+    from .anny_population import PopulationConfig, build_population
+    from .population import describe, summary_figure
+    from .template import load_template
+
+    _check_format(fmt)
+    if sex not in ("male", "female"):
+        raise TailorMeError(f"unknown sex {sex!r} (use male or female)")
+    if n < 1:
+        raise TailorMeError(f"--n must be at least 1, got {n}")
+    template = load_template()
+    config = PopulationConfig(sex=sex, n=n, seed=seed)
+    with typer.progressbar(length=n, label=f"building {n} {sex} subjects",
+                           file=sys.stderr) as bar:
+        last = [0]
+
+        def progress(done, total):
+            bar.update(done - last[0])
+            last[0] = done
+
+        pop = build_population(template, config, progress)
+    pop.save(out, template, fmt=fmt)
+    summary_figure(pop, template, out / "population.png")
+    _print_stats(describe(pop, template))
+    typer.echo(f"wrote {len(pop)} subjects to {out}")
+
+
+@population_app.command("stats")
+def population_stats(folder: Path = typer.Argument(..., help="population folder"),
+                     sex: Optional[str] = typer.Option(None, "--sex", help="if no population.json"),
+                     json_path: Optional[Path] = typer.Option(None, "--json")):
+    """Print the distributions of stature, BMI and the seven measurements of a population."""
+    from .io import write_text_atomic
+    from .population import describe, load_folder
+    from .template import load_template
+
+    template = load_template()
+    pop, report = load_folder(folder, template, sex=sex)
+    for name, why in report.rejected.items():
+        typer.echo(f"rejected {name}: {why}", err=True)
+    if not len(pop):
+        raise TailorMeError(f"{folder}: no valid subject")
+    stats = describe(pop, template)
+    _print_stats(stats)
+    if json_path is not None:
+        write_text_atomic(json_path, json.dumps(stats, indent=2))
+
+
+def _print_stats(stats: dict) -> None:
+    typer.echo(f"{stats['sex']}: {stats['n']} subjects, splits " +
+               ", ".join(f"{k} {v}" for k, v in stats["splits"].items()))
+    typer.echo(f"{'quantity':<16}{'mean':>10}{'sd':>10}{'min':>10}{'max':>10}")
+    units = {"bmi": ("", 1.0, 1), "mass": ("kg", 1.0, 1), "waist_to_height": ("", 1.0, 3)}
+    for name, st in stats["all"].items():
+        unit, scale, digits = units.get(name, ("mm", 1000.0, 1))
+        cells = "".join(f"{st[k] * scale:>10.{digits}f}" for k in ("mean", "sd", "min", "max"))
+        typer.echo(f"{name:<16}{cells}  {unit}")
+
+
 def _check_format(fmt: str) -> None:
     if fmt not in ("obj", "ply", "off"):
         raise TailorMeError(f"unknown mesh format {fmt!r} (use obj, ply or off)")

@@ -248,8 +248,9 @@ def summary_figure(pop: Population, template: Template, path: str | os.PathLike)
         v = np.asarray(values[name])
         scale, unit = (1000.0, "mm") if name not in ("bmi", "waist_to_height") else (1.0, "")
         ax.hist(v * scale, bins=20, color="#8a7fb0")
-        ax.set_title(f"{name}\n{np.mean(v) * scale:.1f} +- {np.std(v) * scale:.1f} {unit}",
-                     fontsize=9)
+        digits = 3 if name == "waist_to_height" else 1
+        ax.set_title(f"{name}\n{np.mean(v) * scale:.{digits}f} +- {np.std(v) * scale:.{digits}f}"
+                     f" {unit}", fontsize=9)
         ax.tick_params(labelsize=7)
     fig.suptitle(f"{pop.sex} population, n = {len(pop)}")
     fig.tight_layout()
