@@ -46,6 +46,9 @@ def test_parameters_are_deterministic_and_split(params):
     assert {"weight", "muscle"} <= set(params["soft"])
     years = params["skeletal"]["age_years"]
     assert years.min() >= 18 and years.max() <= 65
+    # subject k depends on (seed, k) only: a smaller population is a prefix of a larger one
+    few = AP.sample_parameters(AP.PopulationConfig(sex=SEX, n=3, seed=5))
+    assert all(np.array_equal(few[g][k], params[g][k][:3]) for g in few for k in few[g])
     other = AP.sample_parameters(AP.PopulationConfig(sex=SEX, n=200, seed=6))
     assert not np.array_equal(other["skeletal"]["height"], params["skeletal"]["height"])
 

@@ -95,12 +95,16 @@ def anny_local_changes(changes: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 def sample_parameters(config: PopulationConfig) -> dict[str, dict[str, np.ndarray]]:
     """Draw ``config.n`` subjects' parameters.
 
-    Returns ``{"skeletal": {name: (n,)}, "soft": {name: (n,)}}`` with phenotypes (``gender``,
-    ``age``, ``height``, ``proportions`` / ``weight``, ``muscle``), ``age_years``, and local
-    changes by their labels.
+    Subject k's parameters depend only on (``config.seed``, k): each subject has its own
+    random stream, and the Beta phenotypes are drawn by inverse CDF from its uniforms, so a
+    population of 4 is the first 4 of a population of 200. Returns
+    ``{"skeletal": {name: (n,)}, "soft": {name: (n,)}}`` with phenotypes (``gender``, ``age``,
+    ``height``, ``proportions`` / ``weight``, ``muscle``), ``age_years``, and local changes by
+    their labels.
     """
     import torch
     from anny.shape_distribution import SimpleShapeDistribution
+    from scipy.stats import beta as beta_dist
 
     from .correspondence import anny_model
 
@@ -108,38 +112,36 @@ def sample_parameters(config: PopulationConfig) -> dict[str, dict[str, np.ndarra
         raise ValueError(f"unknown sex {config.sex!r}")
     model = anny_model(config.sex)
     dist = SimpleShapeDistribution(model)
-    n = config.n
-    rng = np.random.default_rng(config.seed)
-    torch_gen_state = torch.random.get_rng_state()
-    torch.manual_seed(int(rng.integers(2**31)))
-    try:
-        years = rng.uniform(*config.age_years, size=n)
+    n, s = config.n, config.local_change_scale
+    pheno = ("height", "weight", "muscle", "proportions")
+    streams = [np.random.default_rng([config.seed, k]) for k in range(n)]
+    years = np.array([r.uniform(*config.age_years) for r in streams])
+    u = np.array([r.uniform(size=len(pheno)) for r in streams])  # (n, 4)
+
+    def draw(table):
+        z = np.array([r.normal(size=len(table)) for r in streams]).reshape(n, len(table))
+        return {k: np.clip(z[:, c] * sd * s, -2 * sd * s, 2 * sd * s)
+                for c, (k, sd) in enumerate(table.items())}
+
+    skel_changes, soft_changes = draw(SKELETAL_CHANGES), draw(SOFT_CHANGES)
+    with torch.no_grad():
         age = dist.morphological_age_mapping.morphological_to_anny_age(
             torch.tensor(years, dtype=model.dtype))
         pre = "boys" if config.sex == "male" else "girls"
         ph = {}
-        for k in ("height", "weight", "muscle", "proportions"):
-            d = getattr(dist, f"{pre}_conditional_{k}_distribution").get_torch_distribution(age)
-            ph[k] = d.sample().double().numpy()
-    finally:
-        torch.random.set_rng_state(torch_gen_state)
-    h = ph["height"]
-    ph["height"] = np.clip(h.mean() + HEIGHT_SPREAD * (h - h.mean()) + HEIGHT_SHIFT[config.sex],
-                           0.0, 1.0)
-    s = config.local_change_scale
-
-    def draw(table):
-        return {k: np.clip(rng.normal(0.0, sd * s, size=n), -2 * sd * s, 2 * sd * s)
-                for k, sd in table.items()}
-
+        for c, k in enumerate(pheno):
+            cond = getattr(dist, f"{pre}_conditional_{k}_distribution")
+            a, b = (t.double().numpy() for t in cond.get_distribution_params(age))
+            ph[k] = beta_dist.ppf(u[:, c], a, b)
+            if k == "height":  # narrow the spread about the distribution's mean, then shift
+                mean = a / (a + b)
+                ph[k] = np.clip(mean + HEIGHT_SPREAD * (ph[k] - mean) + HEIGHT_SHIFT[config.sex],
+                                0.0, 1.0)
     skeletal = {"gender": np.full(n, 0.0 if config.sex == "male" else 1.0),
                 "age": age.double().numpy(), "age_years": years,
-                "height": ph["height"], "proportions": ph["proportions"],
-                **draw(SKELETAL_CHANGES)}
+                "height": ph["height"], "proportions": ph["proportions"], **skel_changes}
     soft = {"weight": np.maximum(ph["weight"], LEAN["weight"]),
-            "muscle": np.maximum(ph["muscle"], LEAN["muscle"]), **draw(SOFT_CHANGES)}
-    for k, sd in SOFT_CHANGES.items():  # girths never below the lean body's
-        soft[k] = np.maximum(soft[k], -2 * sd * s)
+            "muscle": np.maximum(ph["muscle"], LEAN["muscle"]), **soft_changes}
     return {"skeletal": skeletal, "soft": soft}
 
 
