@@ -1,0 +1,187 @@
+"""Quadruplet data, training (resume after a kill, 2-process DDP) and evaluation.
+
+A tiny synthetic population (smooth warps of the mean): 4 train, 1 val, 2 test subjects.
+Batches hold Q = 2 quadruplets (8 samples); a step costs ~2-3 s on 2 CPU cores.
+"""
+
+import csv
+import json
+import os
+import pickle
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from tailorme import checkpoint as C
+from tailorme.data import (epoch_quadruplets, make_dataset, quadruplet_pairs)
+from tailorme.population import Population, Subject
+from tailorme.template import N_WRAP
+from tailorme.train import TrainConfig, train
+
+SPLITS = ["train"] * 4 + ["val", "test", "test"]
+
+
+def warp(p, seed, amp=0.01):
+    rng = np.random.default_rng(seed)
+    out = p.copy()
+    for ax in range(3):
+        k = rng.normal(size=3) * 2.0
+        out[:, ax] += amp * np.sin(p @ k + rng.uniform(0, 2 * np.pi))
+    return out
+
+
+@pytest.fixture(scope="module")
+def pop(mean):
+    subs = tuple(Subject(f"s{i}", "female",
+                         mean.map(lambda p, i=i: warp(p, i)).scaled([1 + 0.01 * i, 1 - 0.01 * i, 1]),
+                         {}, sp) for i, sp in enumerate(SPLITS))
+    return Population("female", subs)
+
+
+def test_epoch_quadruplets():
+    q = epoch_quadruplets(5, 200, seed=1, epoch=2, rank=0)
+    assert q.shape == (200, 4) and q.min() >= 0 and q.max() < 5
+    assert (q[:, 0] != q[:, 1]).all() and (q[:, 2] != q[:, 3]).all()
+    assert np.array_equal(q, epoch_quadruplets(5, 200, 1, 2, 0))
+    assert not np.array_equal(q, epoch_quadruplets(5, 200, 1, 2, 1))  # per rank
+    assert not np.array_equal(q, epoch_quadruplets(5, 200, 1, 3, 0))  # per epoch
+    skel, tissue = quadruplet_pairs(np.array([[0, 1, 2, 3]]))
+    assert skel.tolist() == [0, 0, 1, 1] and tissue.tolist() == [2, 3, 2, 3]
+
+
+def test_quadruplet_batch_structure(pop, template, tmp_path):
+    ds = make_dataset(pop, template, quads_per_batch=2, steps_per_epoch=2, seed=5,
+                      cache_dir=tmp_path)
+    b = ds[1]
+    x, m, quads = b["x"], b["m"], b["quads"].numpy()
+    assert x.shape == (8, N_WRAP + 23752, 3) and x.dtype == torch.float32 and m.shape == (8, 7)
+    assert np.array_equal(quads, ds.quads[2:4])
+    train_x = ds.gen.samples
+    for q in range(2):
+        k, l, mm, n = quads[q]
+        rows = x[4 * q: 4 * q + 4]
+        # km, kn share skeleton k; lm, ln share skeleton l: identical wraps and lengths
+        assert torch.equal(rows[0, :N_WRAP], rows[1, :N_WRAP])
+        assert torch.equal(rows[2, :N_WRAP], rows[3, :N_WRAP])
+        np.testing.assert_array_equal(rows[0, :N_WRAP].numpy(), train_x[k, :N_WRAP].astype(np.float32))
+        np.testing.assert_array_equal(rows[2, :N_WRAP].numpy(), train_x[l, :N_WRAP].astype(np.float32))
+        mq = m[4 * q: 4 * q + 4]
+        torch.testing.assert_close(mq[0, :3], mq[1, :3])
+        torch.testing.assert_close(mq[2, :3], mq[3, :3])
+        # different tissues on one skeleton give different skins
+        assert (rows[0, N_WRAP:] - rows[1, N_WRAP:]).abs().max() > 1e-4
+        assert torch.isfinite(rows).all()
+    # X_aa is the subject itself
+    xs, ms = ds.gen.generate(np.array([2]), np.array([2]))
+    np.testing.assert_array_equal(xs[0], train_x[2].astype(np.float32))
+    # the on-disk cache gives the same batch; the dataset pickles (for DataLoader workers)
+    assert len(list(ds.gen.cache_dir.glob("*.npz"))) > 0 and ds.gen.cache_dir.parent == tmp_path
+    ds2 = pickle.loads(pickle.dumps(ds))
+    assert ds2.gen._vt is None
+    b2 = ds2[1]
+    assert torch.equal(b2["x"], x) and torch.equal(b2["m"], m)
+    ds.set_epoch(1)
+    assert not np.array_equal(ds.quads, ds2.quads)
+
+
+def _params(path, template):
+    return C.load_checkpoint(path, template).model.state_dict()
+
+
+def test_train_resume_after_kill_and_evaluate(pop, template, tmp_path):
+    """4 steps uninterrupted == 2 steps, "kill", resume 2 steps (across an epoch end with
+    validation and model checkpoint; 3 batches per epoch). 4 + 2 + 2 steps, not 6 + 3 + 3:
+    a step costs ~3 s here and the file must stay under 90 s."""
+    cfg = TrainConfig(sex="female", epochs=2, quads_per_batch=2, steps_per_epoch=3, seed=3,
+                      checkpoint_every=1, max_steps=4, quiet=True)
+    full = train(cfg, pop, template, tmp_path / "full")
+    assert not full["finished"] and full["step"] == 4
+    # "kill" after step 2 (mid epoch 0), then resume the same run (up to step 4)
+    part = train(dataclasses_replace(cfg, max_steps=2), pop, template, tmp_path / "resumed")
+    assert not part["finished"] and part["step"] == 2
+    assert C.read_meta(tmp_path / "resumed" / "state.safetensors")["counters"]["batch"] == 2
+    # a row logged after the last state was saved, before the kill, is dropped on resume
+    with open(tmp_path / "resumed" / "metrics.csv", "a") as fh:
+        fh.write("train,3,0,2,999,,,,,,,,1,,,,1\n")
+    res = train(cfg, pop, template, tmp_path / "resumed")
+    assert res["step"] == 4
+    states = [C.read_tensors(tmp_path / run / "state.safetensors", C.STATE_FORMAT)
+              for run in ("full", "resumed")]
+    assert states[0][1]["counters"] == states[1][1]["counters"]
+    assert states[0][1]["counters"]["epoch"] == 1 and states[0][1]["counters"]["batch"] == 1
+    ta, tb = states[0][0], states[1][0]
+    assert ta.keys() == tb.keys() and any(k.startswith("optim.") for k in ta)
+    for k in ta:
+        if not k.startswith("rng."):
+            torch.testing.assert_close(ta[k], tb[k], rtol=1e-5, atol=1e-6, msg=k)
+    a = _params(tmp_path / "full" / "model.safetensors", template)  # written at epoch 0 end
+    b = _params(tmp_path / "resumed" / "model.safetensors", template)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6)
+    rows = {}
+    for run in ("full", "resumed"):
+        with open(tmp_path / run / "metrics.csv") as fh:
+            rows[run] = list(csv.DictReader(fh))
+    assert [r["kind"] for r in rows["full"]] == ["train", "train", "train", "val", "train"]
+    assert [(r["kind"], r["step"]) for r in rows["full"]] == \
+        [(r["kind"], r["step"]) for r in rows["resumed"]]
+    losses = [float(r["loss"]) for r in rows["full"] if r["kind"] == "train"]
+    assert all(np.isfinite(losses))
+    np.testing.assert_allclose(losses, [float(r["loss"]) for r in rows["resumed"]
+                                        if r["kind"] == "train"], rtol=1e-4)
+    assert all(float(r["samples_per_s"]) > 0 for r in rows["full"] if r["kind"] == "train")
+    # a different setting refuses to resume
+    with pytest.raises(Exception, match="other settings"):
+        train(dataclasses_replace(cfg, lr=1e-3), pop, template, tmp_path / "resumed")
+    ck = C.load_checkpoint(tmp_path / "full" / "model.safetensors", template)
+    assert ck.provenance["hyperparameters"]["lr"] == 1.71e-4 and ck.provenance["seed"] == 3
+    assert ck.meta["extra"]["val_mae_mm"] > 0
+
+    from tailorme.evaluate import evaluate
+
+    out = evaluate(ck, pop, "test", json_path=tmp_path / "eval.json",
+                   png_path=tmp_path / "eval.png", template=template, n_quads=2)
+    keys = ["sex", "split", "n_samples", "wrap_mae_mm", "skin_mae_mm", "max_vertex_error_mm",
+            "bt_diag_mean", "bt_offdiag_rms", "decoupling_wrap_mm", "decoupling_skin_mm"]
+    assert all(k in out for k in keys)
+    assert out["sex"] == "female" and out["split"] == "test" and out["n_samples"] == 2
+    for k in keys[3:]:
+        assert np.isfinite(out[k]), k
+    assert 0 < out["wrap_mae_mm"] < 100 and out["max_vertex_error_mm"] >= out["skin_mae_mm"]
+    assert json.loads((tmp_path / "eval.json").read_text())["n_samples"] == 2
+    assert (tmp_path / "eval.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def dataclasses_replace(cfg, **kw):
+    import dataclasses
+
+    return dataclasses.replace(cfg, **kw)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_processes(pop, template, tmp_path):
+    """torchrun, 2 CPU processes (gloo), Q = 1 quadruplet per rank (8 samples per step), 2 steps."""
+    pop.save(tmp_path / "pop", template)
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2",
+           "--master-addr=127.0.0.1", f"--master-port={_free_port()}", "-m", "tailorme.train",
+           "--population", str(tmp_path / "pop"), "--sex", "female", "--epochs", "1",
+           "--steps-per-epoch", "2", "--quads", "1", "--out", str(out), "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((out / "result.json").read_text())
+    assert res["world_size"] == 2 and res["step"] == 2 and res["finished"]
+    assert res["ddp_max_param_diff"] == 0.0  # identical parameters on both ranks
+    ck = C.load_checkpoint(out / "model.safetensors", template)
+    assert ck.provenance["world_size"] == 2
+    assert ck.provenance["command"][-1] == "--quiet" and "--population" in ck.provenance["command"]
