@@ -105,3 +105,9 @@ def test_population_build_and_stats(tmp_path):
     assert stats["n"] == 2 and 1.4 < stats["all"]["stature"]["mean"] < 2.1
     one_line_error(run("population", "build", "--sex", "other", "--n", "2", "--out", out),
                    "other")
+
+
+def test_evaluate_bad_checkpoint_is_one_line_exit_2(tmp_path):
+    bad = tmp_path / "model.safetensors"
+    bad.write_bytes(b"not a checkpoint")
+    one_line_error(run("evaluate", bad, "--population", tmp_path), "model.safetensors")

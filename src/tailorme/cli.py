@@ -110,6 +110,25 @@ def population_stats(folder: Path = typer.Argument(..., help="population folder"
         write_text_atomic(json_path, json.dumps(stats, indent=2))
 
 
+_FORWARD = {"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []}
+
+
+@app.command("train", context_settings=_FORWARD, add_help_option=False)
+def train_cmd(ctx: typer.Context):
+    """Train a TailorMe model (options: python -m tailorme.train --help)."""
+    from .train import main as train_main
+
+    raise typer.Exit(train_main(list(ctx.args)))
+
+
+@app.command("evaluate", context_settings=_FORWARD, add_help_option=False)
+def evaluate_cmd(ctx: typer.Context):
+    """Evaluate a checkpoint: CKPT [--split test] [--json PATH] [--png PATH] [--population DIR]."""
+    from .evaluate import main as evaluate_main
+
+    raise typer.Exit(evaluate_main(list(ctx.args)))
+
+
 def _print_stats(stats: dict) -> None:
     typer.echo(f"{stats['sex']}: {stats['n']} subjects, splits " +
                ", ".join(f"{k} {v}" for k, v in stats["splits"].items()))
@@ -129,7 +148,7 @@ def _check_format(fmt: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the app, turning user errors into one line and exit code 2."""
     try:
-        app(args=argv, prog_name="tailorme", standalone_mode=False)
+        rc = app(args=argv, prog_name="tailorme", standalone_mode=False)
     except TailorMeError as exc:
         typer.echo(f"tailorme: error: {exc}", err=True)
         return 2
@@ -145,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
             exc.show()
             return exc.exit_code
         raise
-    return 0
+    return rc if isinstance(rc, int) else 0
 
 
 if __name__ == "__main__":  # pragma: no cover

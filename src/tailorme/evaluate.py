@@ -179,7 +179,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m tailorme.evaluate",
                                 description="Metrics of a trained model on a population split")
     p.add_argument("checkpoint")
-    p.add_argument("--population", required=True)
+    p.add_argument("--population", help="population folder (default: the one recorded in the "
+                   "checkpoint's provenance)")
     p.add_argument("--split", default="test", choices=("train", "val", "test"))
     p.add_argument("--json", dest="json_path")
     p.add_argument("--png", dest="png_path")
@@ -188,10 +189,13 @@ def main(argv=None) -> int:
     try:
         template = load_template(a.template)
         ck = load_checkpoint(a.checkpoint, template)
-        pop, _ = load_folder(a.population, template, sex=ck.sex)
+        source = a.population or ck.provenance.get("population_source")
+        if not source:
+            raise TailorMeError(f"{a.checkpoint}: no population recorded; pass --population DIR")
+        pop, _ = load_folder(source, template, sex=ck.sex)
         res = evaluate(ck, pop, a.split, a.json_path, a.png_path, template=template)
     except TailorMeError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"tailorme: error: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(res, indent=1))
     return 0

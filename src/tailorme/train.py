@@ -433,7 +433,7 @@ def main(argv: list[str] | None = None) -> int:
         res = train(cfg, pop, template, a.out, population_source=str(Path(a.population).resolve()),
                     command=[sys.executable, "-m", "tailorme.train", *argv])
     except TailorMeError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"tailorme: error: {exc}", file=sys.stderr)
         return 2
     finally:
         if int(os.environ.get("WORLD_SIZE", "1")) > 1:
