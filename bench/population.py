@@ -54,6 +54,7 @@ def run(template, sex: str, n: int, seed: int, out_dir: str | None) -> dict:
         "per_subject_s": build_s / n, "deterministic": deterministic,
         "intersections_total": int(sum(inter)), "wrap_vertices_outside_total": int(sum(outside)),
         "wraps_corrected": pop.meta["wraps_corrected"],
+        "skins_corrected": pop.meta["skins_corrected"],
         "r_arm_rig": float(np.corrcoef(arm, rig_arm)[0, 1]),
         "r_leg_rig": float(np.corrcoef(leg, rig_leg)[0, 1]),
         "stats": stats,
@@ -89,7 +90,8 @@ def main(argv=None) -> int:
                                for k in ("chest", "waist", "abdomen", "hip")))
         print(f"  r(arm, rig) {r['r_arm_rig']:.3f}, r(leg, rig) {r['r_leg_rig']:.3f}; "
               f"intersections {r['intersections_total']}, wrap vertices outside "
-              f"{r['wrap_vertices_outside_total']}, wraps corrected {len(r['wraps_corrected'])}")
+              f"{r['wrap_vertices_outside_total']}, wraps corrected {len(r['wraps_corrected'])}, skins corrected "
+              f"{len(r['skins_corrected'])}")
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json + ".tmp", "w") as fh:

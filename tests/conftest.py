@@ -46,6 +46,13 @@ def vt_source(template):
     return VolumetricTransfer(template, frames="source")
 
 
+@pytest.fixture(scope="session")
+def vt_paper(template):
+    from tailorme.transfer import VolumetricTransfer
+
+    return VolumetricTransfer(template, frames="mean")
+
+
 def smooth_warp(points, seed, amplitude=0.02):
     """A smooth, invertible random space warp (low-frequency sinusoids), (n, 3) -> (n, 3)."""
     rng = np.random.default_rng(seed)

@@ -33,10 +33,11 @@ def test_inversions_reported_and_reduced(template, mean):
     assert vol.sum() > 0.04  # tens of litres of soft tissue
 
 
-def test_identity_reproduces_mean(vt, mean):
-    out = vt(mean, mean)
-    assert np.abs(out.skin - mean.skin).max() < 1e-6
-    assert np.array_equal(out.wrap, mean.wrap)
+def test_identity_reproduces_mean(vt, vt_paper, mean):
+    for solver in (vt, vt_paper):
+        out = solver(mean, mean)
+        assert np.abs(out.skin - mean.skin).max() < 1e-6
+        assert np.array_equal(out.wrap, mean.wrap)
 
 
 def test_source_frames_reproduce_any_body(vt_source, bodies):
@@ -45,10 +46,15 @@ def test_source_frames_reproduce_any_body(vt_source, bodies):
         assert np.abs(out.skin - body.skin).max() < 1e-6
 
 
-def test_paper_frames_differ_for_a_rotated_skeleton(vt, bodies):
-    # with frames="mean" a non-mean body on its own skeleton is not exactly reproduced
-    out = vt(bodies[0], bodies[0])
+def test_paper_frames_differ_for_a_rotated_skeleton(vt, vt_paper, bodies):
+    # with the paper's frames="mean" a non-mean body on its own skeleton is not reproduced
+    assert vt.frames == "source"  # the default, measured closer to ground truth
+    out = vt_paper(bodies[0], bodies[0])
     assert np.abs(out.skin - bodies[0].skin).max() > 1e-4
+    # both variants agree when the tissue donor is the mean
+    m = Layers.mean(vt.template)
+    a, b = vt(m, bodies[1]), vt_paper(m, bodies[1])
+    assert np.abs(a.skin - b.skin).max() < 1e-9
 
 
 def thickened(template, mean, factor=1.3):

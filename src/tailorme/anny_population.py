@@ -227,8 +227,10 @@ class AnnyPopulation:
         # resolved against skins moved inwards by the clearance, with a small margin of its own
         self.resolver = CollisionResolver(t, margin=0.0005, mode=self.resolve_mode,
                                           max_outer=12)
-        # the rare per-subject correction: the paper's weighting, full iteration budget
-        self.final_resolver = CollisionResolver(t, margin=0.0005)
+        # the rare per-subject corrections: the paper's weighting, full iteration budget; the
+        # armpit band is not special in generated data (w_lock=1)
+        self.final_resolver = CollisionResolver(t, margin=0.0005, w_lock=1.0)
+        self.skin_resolver = CollisionResolver(t, w_lock=1.0)
 
     # Anny ------------------------------------------------------------------------------------
     def _anny(self, skeletal: dict, soft: dict) -> dict:
@@ -338,7 +340,9 @@ def build_population(template: Template, config: PopulationConfig, progress=None
     ``progress(done, total)`` is called after each batch. Every pair is checked by both
     collision tests (triangle intersections, wrap vertices outside the skin by winding
     number); a pair that fails (rare: the inner envelope is a heuristic bound) has its wrap
-    resolved against its own skin, and is counted in ``meta["wraps_corrected"]``. Returns a
+    resolved against its own skin (``meta["wraps_corrected"]``), and where that cannot reach
+    (a deep skin crease) the skin is moved out over the wrap, a few mm at most
+    (``meta["skins_corrected"]``). Returns a
     :class:`tailorme.population.Population` whose subjects carry their parameters and the
     rig lengths of their skeleton.
     """
@@ -351,20 +355,27 @@ def build_population(template: Template, config: PopulationConfig, progress=None
     n = config.n
     ids = [f"{config.sex[0]}{k:04d}" for k in range(n)]
     splits = assign_splits(ids, config.seed)
-    subjects, values, corrected, final_bad = [], {}, [], 0
+    subjects, values, corrected, skin_corrected, final_bad = [], {}, [], [], 0
     for start in range(0, n, config.batch):
         sl = slice(start, min(n, start + config.batch))
         sk, so = take(params["skeletal"], sl), take(params["soft"], sl)
         skins, joints = gen.skins(sk, so, return_joints=True)
         wraps, _ = gen.wraps(sk)
         for k in range(len(wraps)):
-            if count_intersections(skins[k], wraps[k], template) or \
-                    len(wrap_outside_skin(skins[k], wraps[k], template)):
-                inner = skins[k] - gen.skin_clearance[:, None] * vertex_normals(
-                    skins[k], template.skin_faces)
-                wraps[k], _ = gen.final_resolver.resolve_wrap(inner, wraps[k])
-                corrected.append(ids[sl.start + k])
-                final_bad += bool(count_intersections(skins[k], wraps[k], template))
+            sid = ids[sl.start + k]
+            for attempt in range(4):
+                if not (count_intersections(skins[k], wraps[k], template)
+                        or len(wrap_outside_skin(skins[k], wraps[k], template))):
+                    break
+                if attempt == 0:  # paper 5.2: move the wrap beneath the skin
+                    inner = skins[k] - gen.skin_clearance[:, None] * vertex_normals(
+                        skins[k], template.skin_faces)
+                    wraps[k], _ = gen.final_resolver.resolve_wrap(inner, wraps[k])
+                    corrected.append(sid)
+                else:  # deep creases (armpits of heavy bodies): move the skin out instead
+                    skins[k], _ = gen.skin_resolver.resolve_skin(skins[k], wraps[k])
+                    skin_corrected.append(sid)
+            final_bad += bool(count_intersections(skins[k], wraps[k], template))
         rig = rig_lengths(joints, gen.bone_labels)
         meas = measure_batch(wraps, skins, template)
         for k, i in enumerate(range(sl.start, sl.stop)):
@@ -377,5 +388,5 @@ def build_population(template: Template, config: PopulationConfig, progress=None
         if progress is not None:
             progress(sl.stop, n)
     meta = {"source": "anny", "config": {**config.__dict__}, "wraps_corrected": corrected,
-            "pairs_intersecting": final_bad}
+            "skins_corrected": sorted(set(skin_corrected)), "pairs_intersecting": final_bad}
     return Population(config.sex, tuple(subjects), values, meta)

@@ -5,7 +5,11 @@ Paper section 3.2, Eq. (1)-(2). Per tet t of the soft-tissue layer (:mod:`tailor
     F^t = R_j^t (R_ref^t)^T E_i^t (E_mu^t)^-1,          ref = mu (paper) or i (``frames="source"``)
 
 with E the edge matrix (x1-x4, x2-x4, x3-x4) and R an orthonormal frame of the tet's skeleton
-triangle (first edge, normal, their cross product). The skin follows from the least-squares
+triangle (first edge, normal, their cross product). The default is ``frames="source"``: on the
+open population's ground truth (bench/cartesian_fidelity.py, 20 x 20 held-out pairs per sex)
+it is 2-3x closer than the paper's ``frames="mean"`` (mean skin error 3.2 / 4.5 mm female /
+male against 8.7 / 9.5 mm), because E_i E_mu^-1 already contains the rotation of i's own
+skeleton, which the paper's R_mu^T does not remove. The skin follows from the least-squares
 system  (G^T D G) X_j = G^T D F  with D the tet volumes (|vol|, robust to the mean's few inverted
 elements) and Dirichlet values on the skeleton wrap of j and on the excluded region E, taken
 from j. ``frames="source"`` makes a body's tissue on its own skeleton reproduce it exactly.
@@ -97,7 +101,8 @@ class VolumetricTransfer:
     Parameters
     ----------
     template : the template whose mean defines the rest state
-    frames : ``"mean"`` (paper, F = R_j R_mu^T E_i E_mu^-1) or ``"source"`` (R_j R_i^T ...)
+    frames : ``"source"`` (default, F = R_j R_i^T E_i E_mu^-1) or ``"mean"`` (the paper's
+        F = R_j R_mu^T E_i E_mu^-1)
     blend_width : fall-off distance of the blend weights w^t from E, metres (0 disables)
     check : validate that every input wrap lies inside its skin
 
@@ -108,7 +113,7 @@ class VolumetricTransfer:
     >>> outs = vt.batch([subject_i, ...], [subject_j, ...])            # list of Layers
     """
 
-    def __init__(self, template: Template, frames: Frames = "mean", blend_width: float = 0.05,
+    def __init__(self, template: Template, frames: Frames = "source", blend_width: float = 0.05,
                  check: bool = True, backend: str = "auto"):
         if frames not in ("mean", "source"):
             raise ValueError(f"unknown frames {frames!r} (use 'mean' or 'source')")
