@@ -114,7 +114,7 @@ def frames(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(n, e1), n], axis=2)
 
 
-def naive_transfer(T, tets, tet_prism, weights, src, dst, timings=None):
+def naive_transfer(T, tets, tet_prism, weights, src, dst, timings=None, frames_of="source"):
     """Skin (23752, 3) of tissue donor ``src`` on skeleton donor ``dst`` ((37143, 3) samples),
     everything assembled from scratch and solved with spsolve."""
     from tailorme.template import N_SAMPLE, N_WRAP
@@ -146,11 +146,12 @@ def naive_transfer(T, tets, tet_prism, weights, src, dst, timings=None):
     fix = np.flatnonzero(fixed)
     A_ff = A[free][:, free].tocsc()
     A_fc = A[free][:, fix]
-    # target gradients F = R_j R_mu^T E_i E_mu^-1, blended towards E_j E_mu^-1 near E
+    # target gradients F = R_j R_ref^T E_i E_mu^-1 (ref = i for frames "source", the mean for
+    # the paper's "mean"), blended towards E_j E_mu^-1 near E
     tri = T.wrap_faces[tet_prism]
-    r_mu, r_j = frames(x_mu, tri), frames(dst, tri)
+    r_ref, r_j = frames(src if frames_of == "source" else x_mu, tri), frames(dst, tri)
     e_i, e_j = edge_matrices(src, tets), edge_matrices(dst, tets)
-    F = r_j @ r_mu.transpose(0, 2, 1) @ e_i @ e_mu_inv
+    F = r_j @ r_ref.transpose(0, 2, 1) @ e_i @ e_mu_inv
     w = weights[tet_prism][:, None, None]
     F = (1.0 - w) * F + w * (e_j @ e_mu_inv)
     # least squares G^T D G x = G^T D F, rows of G X are F^T
@@ -429,7 +430,7 @@ def main(argv=None) -> int:
         fast_sweep = sweep(tissues, skeletons, args.batch)  # same time window as pair k
         t = time.perf_counter()
         skin, A_ff = naive_transfer(T, tets, tet_prism, vt.weights, tissues[k].sample(),
-                                    skeletons[k].sample(), nt)
+                                    skeletons[k].sample(), nt, frames_of=vt.frames)
         naive_t.append(time.perf_counter() - t)
         ratios.append(naive_t[-1] * args.pairs / fast_sweep)
         naive_out.append(skin)
