@@ -145,3 +145,13 @@ def test_ascii_ply_is_read(tmp_path):
                  "end_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n")
     m = read_mesh(p)
     assert m.vertices.shape == (4, 3) and m.faces.tolist() == [[0, 1, 2], [0, 2, 3]]
+
+
+def test_atomic_writes_have_normal_permissions(tmp_path, template):
+    import os
+    import stat
+
+    path = write_mesh(tmp_path / "a.ply", template.mean_skin, template.skin_faces)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
