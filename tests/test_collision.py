@@ -10,36 +10,10 @@ from tailorme import collision as C
 from tailorme.errors import InvalidInputError
 from tailorme.geometry import vertex_normals
 from tailorme.layers import Layers
+from meshes import icosphere
 
 
 # --- small meshes -------------------------------------------------------------------------
-
-def icosphere(sub, r=1.0, center=(0.0, 0.0, 0.0)):
-    """Outward-oriented icosphere: (V, F)."""
-    t = (1 + 5 ** 0.5) / 2
-    v = [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t], [0, -1, -t],
-         [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]]
-    f = [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
-         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
-         [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]]
-    v = [np.array(p, float) / np.linalg.norm(p) for p in v]
-    for _ in range(sub):
-        mid, nf = {}, []
-
-        def m(a, b):
-            key = (min(a, b), max(a, b))
-            if key not in mid:
-                p = v[a] + v[b]
-                v.append(p / np.linalg.norm(p))
-                mid[key] = len(v) - 1
-            return mid[key]
-
-        for a, b, c in f:
-            ab, bc, ca = m(a, b), m(b, c), m(c, a)
-            nf += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
-        f = nf
-    return np.array(v) * r + np.asarray(center), np.array(f, dtype=np.int64)
-
 
 def brute_force(V1, F1, V2, F2):
     i, j = np.meshgrid(np.arange(len(F1)), np.arange(len(F2)), indexing="ij")
