@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 import warnings
 
 import numpy as np
+
+from tailorme.io import write_text_atomic
 
 warnings.filterwarnings("ignore")
 
@@ -99,11 +100,7 @@ def main(argv=None) -> int:
     for sex, r in results["sexes"].items():
         print(f"{sex}: better frames = {r['better']}")
     if args.json:
-        tmp = args.json + ".tmp"
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(tmp, "w") as fh:
-            json.dump(results, fh, indent=2)
-        os.replace(tmp, args.json)
+        write_text_atomic(args.json, json.dumps(results, indent=2))
     return 0
 
 

@@ -20,6 +20,8 @@ import warnings
 
 import numpy as np
 
+from tailorme.io import write_text_atomic
+
 warnings.filterwarnings("ignore")
 
 
@@ -93,10 +95,7 @@ def main(argv=None) -> int:
               f"{r['wrap_vertices_outside_total']}, wraps corrected {len(r['wraps_corrected'])}, skins corrected "
               f"{len(r['skins_corrected'])}")
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json + ".tmp", "w") as fh:
-            json.dump(results, fh, indent=2)
-        os.replace(args.json + ".tmp", args.json)
+        write_text_atomic(args.json, json.dumps(results, indent=2))
     return 0
 
 

@@ -22,6 +22,8 @@ import warnings
 
 import numpy as np
 
+from tailorme.io import write_text_atomic
+
 warnings.filterwarnings("ignore")
 
 
@@ -92,10 +94,7 @@ def main(argv=None) -> int:
         results["runs"].append(r)
         print(f"{r['batch']:>6}{r['workers']:>8}{r['samples_per_s']:>11.2f}{r['wall_s']:>8.1f}")
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json + ".tmp", "w") as fh:
-            json.dump(results, fh, indent=2)
-        os.replace(args.json + ".tmp", args.json)
+        write_text_atomic(args.json, json.dumps(results, indent=2))
     return 0
 
 

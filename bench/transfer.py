@@ -34,6 +34,8 @@ import scipy
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from tailorme.io import write_text_atomic
+
 warnings.filterwarnings("ignore", message=".*[Ss]parse.*")  # torch's beta-state CSR notices
 
 TARGET_PAIRS_PER_S = 100.0
@@ -479,10 +481,7 @@ def main(argv=None) -> int:
 
     print_table(res)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(args.json.name + ".tmp")
-        tmp.write_text(json.dumps(res, indent=2) + "\n")
-        os.replace(tmp, args.json)
+        write_text_atomic(args.json, json.dumps(res, indent=2) + "\n")
         print(f"\nwrote {args.json}")
     if not ok:
         print(f"FAIL: fast and reference transfer differ by {res['max_abs_diff_m']:.3g} m "
