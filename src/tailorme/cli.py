@@ -64,7 +64,7 @@ def population_build(
         fmt: str = typer.Option("ply", "--format", help="mesh format: ply, obj or off")):
     """Generate an open population of skeleton/skin pairs from the Anny body model."""
     from .anny_population import PopulationConfig, build_population
-    from .population import describe, summary_figure
+    from .population import describe, population_values, summary_figure
     from .template import load_template
 
     _check_format(fmt)
@@ -84,8 +84,9 @@ def population_build(
 
         pop = build_population(template, config, progress)
     pop.save(out, template, fmt=fmt)
-    summary_figure(pop, template, out / "population.png")
-    _print_stats(describe(pop, template))
+    values = population_values(pop, template)  # measured once for the figure and the table
+    summary_figure(pop, template, out / "population.png", values)
+    _print_stats(describe(pop, template, values))
     typer.echo(f"wrote {len(pop)} subjects to {out}")
 
 

@@ -49,8 +49,6 @@ def _load(path: str | os.PathLike, what: str) -> tuple[Path, np.ndarray, np.ndar
     path = Path(path)
     try:
         mesh = read_mesh(path)
-    except MeshFormatError:
-        raise
     except (OSError, UnicodeDecodeError) as exc:
         raise MeshFormatError(f"{path}: cannot read {what} ({exc})") from None
     v = mesh.vertices

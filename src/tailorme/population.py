@@ -218,9 +218,10 @@ def population_values(pop: Population, template: Template) -> dict[str, np.ndarr
     return values
 
 
-def describe(pop: Population, template: Template) -> dict:
-    """Mean, sd, min, max of :func:`population_values` (metres, kg) and split sizes."""
-    values = population_values(pop, template)
+def describe(pop: Population, template: Template, values: dict | None = None) -> dict:
+    """Mean, sd, min, max of :func:`population_values` (metres, kg) and split sizes; pass
+    ``values`` if already computed."""
+    values = population_values(pop, template) if values is None else values
 
     def stats(v):
         v = np.asarray(v, dtype=np.float64)
@@ -233,13 +234,14 @@ def describe(pop: Population, template: Template) -> dict:
     return out
 
 
-def summary_figure(pop: Population, template: Template, path: str | os.PathLike) -> Path:
+def summary_figure(pop: Population, template: Template, path: str | os.PathLike,
+                   values: dict | None = None) -> Path:
     """PNG with histograms of stature, BMI, WHtR and the seven measurements (mm)."""
     from matplotlib.figure import Figure
 
     from .io import atomic_path
 
-    values = population_values(pop, template)
+    values = population_values(pop, template) if values is None else values
     names = ["stature", "bmi", "waist_to_height", "torso_length", "arm_length", "leg_length",
              "chest", "waist", "abdomen", "hip"]
     fig = Figure(figsize=(15, 6), dpi=100)
