@@ -213,3 +213,20 @@ def test_template_network(template):
         y = net.decode(code)
     assert y.shape == (2, N_SAMPLE, 3) and y.dtype == torch.float32
     assert torch.isfinite(y).all()
+
+
+def test_gather_csr_backward_matches_index_select():
+    """The CSR backward of the spiral / up-sampling gather equals index_select's scatter-add,
+    including input rows no index refers to."""
+    from tailorme.model import gather, transpose_csr
+
+    g = torch.Generator().manual_seed(0)
+    index = torch.randint(0, 7, (40,), generator=g)  # rows 7..9 of x are never gathered
+    x = torch.randn(3, 10, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(3, 40, 5, generator=g, dtype=torch.float64)
+    (gather(x, index, transpose_csr(index, 7)) * w).sum().backward()
+    fast = x.grad.clone()
+    x.grad = None
+    (x.index_select(1, index) * w).sum().backward()
+    assert torch.allclose(fast, x.grad, atol=1e-12)
+    assert torch.all(fast[:, 7:] == 0)

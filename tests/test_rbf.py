@@ -31,4 +31,4 @@ def test_interpolates_and_reproduces_affine():
     # batched coefficients and a reused basis agree with the plain call
     basis = warp.basis(x)
     both = warp.displacement(x, np.stack([d, 2 * d]), basis=basis)
-    assert np.abs(both[1] - 2 * warp.displacement(x, d)).max() < 1e-12
+    assert np.abs(both[1] - 2 * warp.displacement(x, d)).max() < 1e-10  # compiled single-set path sums in another order

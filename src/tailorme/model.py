@@ -21,6 +21,7 @@ Weights: Xavier-uniform, zero biases (as the reference).
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -76,14 +77,60 @@ class ModelConfig:
 # functional core
 
 
+def transpose_csr(index: torch.Tensor, n_in: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(crow, col)`` of the CSR matrix G^T (n_in, M) of the gather ``x[index]`` (M,)."""
+    index = index.reshape(-1)
+    crow = torch.zeros(n_in + 1, dtype=torch.long, device=index.device)
+    crow[1:] = torch.bincount(index, minlength=n_in).cumsum(0)
+    return crow, torch.argsort(index, stable=True)
+
+
+#: Largest batch whose gather backward uses the CSR product (measured: 4x faster at B = 1,
+#: slower at B = 16 on 2 cores).
+CSR_MAX_BATCH = 4
+
+
+class _Gather(torch.autograd.Function):
+    """``x.index_select(1, index)`` whose backward is a CSR product with G^T per batch row
+    (on CPU 4x faster than the scatter-add ``index_select`` backs up with)."""
+
+    @staticmethod
+    def forward(ctx, x, index, crow, col):
+        ctx.n_in, ctx.crow, ctx.col = x.shape[1], crow, col
+        return x.index_select(1, index)
+
+    @staticmethod
+    def backward(ctx, grad):
+        crow = ctx.crow
+        if len(crow) - 1 < ctx.n_in:  # trailing rows no index refers to
+            crow = torch.cat([crow, crow[-1:].expand(ctx.n_in + 1 - len(crow))])
+        with warnings.catch_warnings():  # "sparse CSR support is in beta"
+            warnings.simplefilter("ignore", UserWarning)
+            gt = torch.sparse_csr_tensor(crow, ctx.col,
+                                         torch.ones(len(ctx.col), dtype=grad.dtype,
+                                                    device=grad.device),
+                                         size=(ctx.n_in, grad.shape[1]), check_invariants=False)
+        return torch.stack([gt @ g.contiguous() for g in grad]), None, None, None
+
+
+def gather(x: torch.Tensor, index: torch.Tensor, transpose=None) -> torch.Tensor:
+    """(B, n_in, C) -> (B, M, C) rows ``index`` (M,); ``transpose`` = :func:`transpose_csr`
+    of ``index`` selects the CSR backward, used on CPU for batches of at most
+    :data:`CSR_MAX_BATCH` (fitting; at training batch sizes the scatter-add is as fast)."""
+    if (transpose is None or not x.requires_grad or x.device.type != "cpu"
+            or x.shape[0] > CSR_MAX_BATCH):
+        return x.index_select(1, index)
+    return _Gather.apply(x, index, *transpose)
+
+
 def spiral_conv(x: torch.Tensor, spiral: torch.Tensor, weight: torch.Tensor,
-                bias: torch.Tensor | None) -> torch.Tensor:
+                bias: torch.Tensor | None, transpose=None) -> torch.Tensor:
     """(B, N, C) -> (B, N, C_out): gather the S spiral neighbours, concatenate, linear map.
 
     ``spiral`` (N, S) int64; ``weight`` (C_out, S * C); neighbour-major order (entry s of the
     spiral gives columns ``s*C .. s*C + C - 1``). When C_out < C the same map is evaluated as
     "project, then gather and sum" (``y_v = sum_s W_s x_spiral[v,s]``), which moves C_out / C of
-    the memory (the final 32 -> 3 layer).
+    the memory (the final 32 -> 3 layer). ``transpose``: see :func:`gather`.
     """
     b, n_in, c = x.shape
     n, s = spiral.shape
@@ -94,7 +141,7 @@ def spiral_conv(x: torch.Tensor, spiral: torch.Tensor, weight: torch.Tensor,
         idx = spiral * s + torch.arange(s, device=spiral.device)
         y = p.index_select(1, idx.reshape(-1)).reshape(b, n, s, o).sum(2)
         return y if bias is None else y + bias
-    g = x.index_select(1, spiral.reshape(-1)).reshape(b, n, s * c)
+    g = gather(x, spiral.reshape(-1), transpose).reshape(b, n, s * c)
     return F.linear(g, weight, bias)
 
 
@@ -103,11 +150,12 @@ def pool_down(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return x.index_select(1, index)
 
 
-def pool_up(x: torch.Tensor, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+def pool_up(x: torch.Tensor, index: torch.Tensor, weight: torch.Tensor,
+            transpose=None) -> torch.Tensor:
     """(B, n_coarse, C) -> (B, n_fine, C): U x with rows ``index`` (n_fine, 3), ``weight``."""
     b, _, c = x.shape
     n, k = index.shape
-    g = x.index_select(1, index.reshape(-1)).reshape(b, n, k, c)
+    g = gather(x, index.reshape(-1), transpose).reshape(b, n, k, c)
     return (g * weight[None, :, :, None]).sum(2)
 
 
@@ -126,9 +174,13 @@ class SpiralConv(nn.Module):
         self.linear = nn.Linear(in_channels * self.spiral.shape[1], out_channels)
         nn.init.xavier_uniform_(self.linear.weight)
         nn.init.zeros_(self.linear.bias)
+        crow, col = transpose_csr(self.spiral, int(self.spiral.max()) + 1)
+        self.register_buffer("t_crow", crow, persistent=False)
+        self.register_buffer("t_col", col, persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return spiral_conv(x, self.spiral, self.linear.weight, self.linear.bias)
+        return spiral_conv(x, self.spiral, self.linear.weight, self.linear.bias,
+                           (self.t_crow, self.t_col))
 
 
 class Down(nn.Module):
@@ -148,9 +200,12 @@ class Up(nn.Module):
                              persistent=False)
         self.register_buffer("weight", torch.as_tensor(np.asarray(weight), dtype=torch.float32),
                              persistent=False)
+        crow, col = transpose_csr(self.index, int(self.index.max()) + 1)
+        self.register_buffer("t_crow", crow, persistent=False)
+        self.register_buffer("t_col", col, persistent=False)
 
     def forward(self, x):
-        return pool_up(x, self.index, self.weight)
+        return pool_up(x, self.index, self.weight, (self.t_crow, self.t_col))
 
 
 class TailorMeNet(nn.Module):

@@ -12,8 +12,11 @@ product with a precomputed kernel matrix (paper section 5.3).
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 import scipy.linalg as sla
+
+from . import _kernels  # noqa: F401  (selects numba's threading layer before first use)
 
 
 def farthest_point_sampling(points: np.ndarray, k: int, start: int = 0,
@@ -41,6 +44,24 @@ def farthest_point_sampling(points: np.ndarray, k: int, start: int = 0,
         chosen[n] = i
         dist = np.minimum(dist, np.linalg.norm(sub - sub[i], axis=1))
     return cand[chosen]
+
+
+@nb.njit(parallel=True, cache=True, fastmath=True)
+def _evaluate(x, c, w, out):  # pragma: no cover - compiled
+    """out[p] = sum_i w_i |x_p - c_i|^3 + w_n + w_{n+1:} x_p, one point per thread."""
+    n = c.shape[0]
+    for p in nb.prange(x.shape[0]):
+        a0 = w[n, 0] + w[n + 1, 0] * x[p, 0] + w[n + 2, 0] * x[p, 1] + w[n + 3, 0] * x[p, 2]
+        a1 = w[n, 1] + w[n + 1, 1] * x[p, 0] + w[n + 2, 1] * x[p, 1] + w[n + 3, 1] * x[p, 2]
+        a2 = w[n, 2] + w[n + 1, 2] * x[p, 0] + w[n + 2, 2] * x[p, 1] + w[n + 3, 2] * x[p, 2]
+        for i in range(n):
+            dx, dy, dz = x[p, 0] - c[i, 0], x[p, 1] - c[i, 1], x[p, 2] - c[i, 2]
+            r2 = dx * dx + dy * dy + dz * dz
+            k = r2 * np.sqrt(r2)
+            a0 += k * w[i, 0]
+            a1 += k * w[i, 1]
+            a2 += k * w[i, 2]
+        out[p, 0], out[p, 1], out[p, 2] = a0, a1, a2
 
 
 def _kernel(x: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -92,7 +113,11 @@ class TriharmonicWarp:
         w = self.coefficients(displacements)
         if basis is not None:
             return basis @ w
-        x = np.asarray(points, dtype=np.float64)
+        x = np.ascontiguousarray(points, dtype=np.float64)
+        if w.ndim == 2:  # one set: compiled kernel, no (m, n) temporaries
+            out = np.empty((len(x), 3))
+            _evaluate(x, self.centres, np.ascontiguousarray(w), out)
+            return out
         out = np.empty(w.shape[:-2] + (len(x), 3))
         for s in range(0, len(x), chunk):
             out[..., s:s + chunk, :] = self.basis(x[s:s + chunk]) @ w
