@@ -172,6 +172,8 @@ class Checkpoint:
 
     model: "torch.nn.Module"
     meta: dict = field(default_factory=dict)
+    #: tensors stored beside the model's (e.g. ``latent.mean``, ``latent.cov`` of shipped models)
+    tensors: dict = field(default_factory=dict)
 
     @property
     def sex(self) -> str | None:
@@ -205,10 +207,17 @@ def model_meta(model, template, sex: str | None, prov: dict | None, extra: dict 
 
 
 def save_checkpoint(path: str | os.PathLike, model, template, *, sex: str | None = None,
-                    provenance: dict | None = None, extra: dict | None = None) -> Path:
-    """Write a trained model (a TailorMeNet, or a DDP wrapper of one) atomically to ``path``."""
+                    provenance: dict | None = None, extra: dict | None = None,
+                    tensors: dict | None = None) -> Path:
+    """Write a trained model (a TailorMeNet, or a DDP wrapper of one) atomically to ``path``.
+
+    ``tensors``: further named tensors (names must not start with ``model.``)."""
     model = getattr(model, "module", model)
+    extra_t = dict(tensors or {})
+    if any(k.startswith("model.") for k in extra_t):
+        raise ValueError("extra tensor names must not start with 'model.'")
     tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+    tensors.update(extra_t)
     return write_tensors(path, tensors, model_meta(model, template, sex, provenance, extra))
 
 
@@ -255,7 +264,8 @@ def load_checkpoint(path: str | os.PathLike, template=None, device="cpu") -> Che
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: invalid model description ({exc})") from None
     _load_model_state(path, model, tensors)
-    return Checkpoint(model.to(device).eval(), doc)
+    rest = {k: v for k, v in tensors.items() if not k.startswith("model.")}
+    return Checkpoint(model.to(device).eval(), doc, rest)
 
 
 # --------------------------------------------------------------------------------------------
