@@ -8,10 +8,14 @@
   centres sit on the template's full skeleton wrap (paper 5.3); the system depends on the
   template only and is factorised once, each new wrap costs one back-substitution.
 
-Collision resolution (5.2) lives in :mod:`tailorme.collision`.
+Collision resolution (5.2) lives in :mod:`tailorme.collision`; :class:`PostProcessor` runs the
+whole chain (symmetrise, stitch the scan's head, smooth, resolve, count, embed the bones).
 """
 
 from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -77,3 +81,132 @@ class BoneEmbedding:
         bones = self.template.bones.vertices
         disp = full[self.centres] - self.rest[self.centres]
         return bones + self.warp.displacement(bones, disp)
+
+
+SIDES = ("wrap", "skin", "none")
+
+
+@dataclass(frozen=True)
+class PostConfig:
+    """Settings of :class:`PostProcessor`.
+
+    ``resolve``: ``"wrap"`` moves the wrap beneath the fixed skin (paper 5.2, used after a
+    fit or a skeleton edit); ``"skin"`` keeps the wrap and moves the skin (the symmetric mode,
+    for soft tissue edited over a fixed skeleton; the viewer lacks it); ``"none"``.
+    ``collision_mode``: ``"paper"`` or ``"viewer"`` (:class:`~tailorme.collision.CollisionResolver`).
+    """
+
+    face_blend: float = FACE_BLEND
+    smooth: bool = True
+    resolve: str = "wrap"
+    collision_mode: str = "paper"
+    shrink: bool = True
+    bones: bool = True
+    bone_centres: int = 3000
+    fallback: bool = True   # a resolve that leaves crossings gets a second round
+
+    def __post_init__(self):
+        if self.resolve not in SIDES:
+            raise ValueError(f"unknown resolve side {self.resolve!r} (use {', '.join(SIDES)})")
+
+
+@dataclass(frozen=True, eq=False)
+class PostResult:
+    """Post-processed ``layers``, the ``full_wrap`` (23752, 3), ``bones`` (36860, 3) or None,
+    the two independent checks after the chain and the time per step (seconds).
+
+    ``seconds`` keys: symmetrize (with the head stitch), smooth, resolve, shrink, bones,
+    check."""
+
+    layers: Layers
+    full_wrap: np.ndarray
+    bones: np.ndarray | None
+    intersections: int        # skin/wrap triangle pairs (grid + exact test)
+    wrap_outside: int         # wrap vertices outside the skin (winding number)
+    report: object | None     # the CollisionReport of the resolve
+    fallback_report: object | None = None  # the second round, when the first left crossings
+    seconds: dict = field(default_factory=dict)
+
+
+class PostProcessor:
+    """The post-processing chain of paper section 5, operators built once per template/sex."""
+
+    def __init__(self, template: Template, sex: str = "female", config: PostConfig | None = None):
+        self.template, self.sex, self.config = template, sex, config or PostConfig()
+        self._resolver = self._bones = self._stitcher = None
+
+    @property
+    def resolver(self):
+        if self._resolver is None:
+            from .collision import CollisionResolver
+
+            self._resolver = CollisionResolver(self.template, mode=self.config.collision_mode)
+        return self._resolver
+
+    @property
+    def bone_embedding(self) -> BoneEmbedding:
+        if self._bones is None:
+            self._bones = BoneEmbedding(self.template, self.sex, self.config.bone_centres)
+        return self._bones
+
+    @property
+    def stitcher(self):
+        if self._stitcher is None:
+            from .stitch import DifferentialStitcher
+
+            self._stitcher = DifferentialStitcher(self.template, self.template.head)
+        return self._stitcher
+
+    def warm(self) -> "PostProcessor":
+        """Build every operator now (factorisations), so that calls time only the work."""
+        _ = self.resolver, self.stitcher
+        if self.config.bones:
+            _ = self.bone_embedding
+        return self
+
+    def __call__(self, layers: Layers, scan: np.ndarray | None = None,
+                 resolve: str | None = None) -> PostResult:
+        """Post-process ``layers``; ``scan`` (23752, 3): stitch its head back (delta mode)."""
+        from .collision import count_intersections, wrap_outside_skin
+
+        cfg, t = self.config, self.template
+        side = resolve or cfg.resolve
+        if side not in SIDES:
+            raise ValueError(f"unknown resolve side {side!r} (use {', '.join(SIDES)})")
+        secs, clock = {}, time.perf_counter()
+
+        def lap(name):
+            nonlocal clock
+            now = time.perf_counter()
+            secs[name] = now - clock
+            clock = now
+
+        skin = symmetrize_face(layers.skin, t, cfg.face_blend)
+        if scan is not None:
+            skin = self.stitcher(skin, scan)
+        lap("symmetrize")
+        if cfg.smooth:
+            skin = smooth_skin(skin, t)
+        lap("smooth")
+        wrap, report, fb = layers.wrap, None, None
+        if side != "none":
+            skin, wrap, report = self._resolve(side, skin, wrap)
+            if cfg.fallback and (report.final_intersections or report.final_outside):
+                skin, wrap, fb = self._resolve(side, skin, wrap)
+        lap("resolve")
+        out = Layers(wrap, skin)
+        full = out.full_wrap(t, shrink=cfg.shrink)
+        lap("shrink")
+        bones = self.bone_embedding(out, shrink=cfg.shrink) if cfg.bones else None
+        lap("bones")
+        n_int = count_intersections(skin, wrap, t)
+        n_out = len(wrap_outside_skin(skin, wrap, t))
+        lap("check")
+        return PostResult(out, full, bones, n_int, n_out, report, fb, secs)
+
+    def _resolve(self, side, skin, wrap):
+        if side == "wrap":
+            wrap, report = self.resolver.resolve_wrap(skin, wrap)
+        else:
+            skin, report = self.resolver.resolve_skin(skin, wrap)
+        return skin, wrap, report
