@@ -29,7 +29,7 @@ def one_line_error(res, *words):
 
 def test_demo_writes_meshes_picture_and_table(tmp_path):
     out = tmp_path / "demo"
-    res = run("demo", "-o", out)
+    res = run("demo", "--transfer", "-o", out)
     assert res.returncode == 0, res.stderr
     for word in ("torso_length", "waist", "hip", "before mm", "after mm"):
         assert word in res.stdout
@@ -111,3 +111,70 @@ def test_evaluate_bad_checkpoint_is_one_line_exit_2(tmp_path):
     bad = tmp_path / "model.safetensors"
     bad.write_bytes(b"not a checkpoint")
     one_line_error(run("evaluate", bad, "--population", tmp_path), "model.safetensors")
+
+
+# --------------------------------------------------------------------------------------------
+# fit / edit / sample with the shipped model
+
+
+@pytest.fixture(scope="module")
+def scan_file(tmp_path_factory, template):
+    from tailorme.shape_model import TailorMe
+
+    m = TailorMe.load("female", template)
+    skin = m.decode_layers(m.sample(1, seed=2))[0].skin
+    return write_mesh(tmp_path_factory.mktemp("scan") / "scan.ply", skin, template.skin_faces)
+
+
+SUMMARY_KEYS = {"skin_mae_mm", "latent", "measurements_before", "measurements_after",
+                "intersections", "seconds"}
+
+
+def test_fit_command_writes_layers_bones_and_summary(tmp_path, scan_file):
+    res = run("fit", scan_file, "-o", tmp_path / "o", "--json", tmp_path / "f.json",
+              "--format", "glb")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "f.json").read_text())
+    assert SUMMARY_KEYS <= set(doc) and len(doc["latent"]) == 103
+    assert doc["intersections"] == 0 and doc["skin_mae_mm"] < 3.0
+    names = sorted(p.name for p in (tmp_path / "o").iterdir())
+    assert names == ["fit_bones.glb", "fit_skin.glb", "fit_wrap.glb"]
+
+
+def test_edit_command_meets_the_request(tmp_path, scan_file):
+    res = run("edit", scan_file, "--arm-length", "-0.038", "--target", "waist=0.75",
+              "-o", tmp_path / "o", "--json", tmp_path / "e.json", "--method", "paper")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "e.json").read_text())
+    assert SUMMARY_KEYS <= set(doc)
+    b, a = doc["measurements_before"], doc["measurements_after"]
+    assert abs(a["arm_length"] - b["arm_length"] + 0.038) < 0.002
+    assert abs(a["waist"] - 0.75) < 0.003  # after post-processing (smoothing, resolve)
+    assert doc["intersections"] == 0
+    assert "before mm" in res.stdout and (tmp_path / "o" / "edit_bones.obj").is_file()
+
+
+def test_sample_command(tmp_path):
+    res = run("sample", "--n", "2", "--seed", "4", "-o", tmp_path / "s", "--json",
+              tmp_path / "s.json", "--no-bones", "--format", "ply")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "s.json").read_text())
+    assert doc["n"] == 2 and doc["intersections"] == 0 and len(doc["people"]) == 2
+    assert (tmp_path / "s" / "sample0001_skin.ply").is_file()
+
+
+def test_fit_and_edit_bad_inputs_exit_2_and_write_nothing(tmp_path, template, mean, scan_file):
+    out = tmp_path / "o"
+    short = write_mesh(tmp_path / "short.off", mean.skin[:-2], np.zeros((0, 3), dtype=int))
+    one_line_error(run("fit", short, "-o", out), "23750", "23752")
+    nan = mean.skin.copy()
+    nan[3] = np.nan
+    one_line_error(run("fit", write_mesh(tmp_path / "nan.ply", nan, template.skin_faces),
+                       "-o", out), "NaN")
+    mm = write_mesh(tmp_path / "mm.ply", mean.skin * 1000, template.skin_faces)
+    one_line_error(run("edit", mm, "--waist", "-0.05", "-o", out), "millimetres")
+    one_line_error(run("edit", scan_file, "--target", "neck=0.4", "-o", out), "neck")
+    one_line_error(run("edit", scan_file, "-o", out), "nothing to edit")
+    one_line_error(run("fit", scan_file, "-o", out, "--model", tmp_path / "none.safetensors"),
+                   "none.safetensors")
+    assert not out.exists()

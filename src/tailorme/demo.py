@@ -1,8 +1,12 @@
-"""``tailorme demo``: the foundation on built-in defaults.
+"""``tailorme demo``: the main job on built-in defaults (paper Fig. 9), and the transfer demo.
 
-Transfers the template's mean soft tissue onto two skeletons, the artist's female template
-(``template_female_skel.off``, its E from the same file) and the mean skeleton scaled, measures
-all bodies, writes the meshes and a before/after picture.
+:func:`run_demo`: fit the shipped model to a scan (default: the template's mean skin), infer
+its skeleton, shorten the arms by 38 mm and reduce the waist by 50 mm by delta manipulation,
+post-process, write skin / skeleton wrap / bones before and after, a PNG with before, after and
+the per-vertex displacement, the measurement table and ``demo.json``.
+
+:func:`run_transfer_demo` (``tailorme demo --transfer``): the template's mean soft tissue on two
+skeletons, the artist's female template and the mean skeleton scaled.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ def foot_point(skin: np.ndarray) -> np.ndarray:
     return 0.5 * (skin[5283] + skin[15901])
 
 
-def run_demo(template: Template, out_dir: Path, fmt: str = "obj", log=print) -> DemoResult:
+def run_transfer_demo(template: Template, out_dir: Path, fmt: str = "obj", log=print) -> DemoResult:
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -88,3 +92,77 @@ def _picture(template: Template, bodies: dict[str, Layers], path: Path) -> Path:
         ]))
     render_layers(path, panels, views=("front", "side"))
     return path
+
+
+#: The main demo's edit (paper Fig. 9): arms 38 mm shorter, waist 50 mm smaller.
+DEMO_EDIT = {"arm_length": -0.038, "waist": -0.05}
+
+
+@dataclass(frozen=True)
+class MainDemoResult:
+    out_dir: Path
+    files: list[Path]
+    summary: dict
+    seconds: float
+
+
+def run_demo(template: Template, out_dir: Path, fmt: str = "obj", sex: str = "female",
+             scan: np.ndarray | None = None, model=None, method: str = "fast",
+             log=print) -> MainDemoResult:
+    """Fit, edit (``DEMO_EDIT``), post-process and export; see the module docstring."""
+    from .edit import EditRequest, leg_skin_vertices
+    from .export import export_body
+    from .fit import FitConfig
+    from .inference import Pipeline
+    from .shape_model import TailorMe
+
+    t0 = time.perf_counter()
+    out_dir = Path(out_dir)
+    model = model or TailorMe.load(sex, template)
+    scan = template.mean_skin.copy() if scan is None else scan
+    pipe = Pipeline(model, FitConfig(method=method)).warm()
+    log(f"loaded the {model.sex} model and built the operators in {time.perf_counter() - t0:.1f} s")
+    fitted = pipe.fit(scan)
+    log(f"fit ({method}): skin MAE {fitted.skin_mae_mm:.2f} mm in {fitted.seconds['fit']:.2f} s,"
+        f" post-processing {fitted.seconds['post']:.2f} s")
+    edited = pipe.edit(scan, EditRequest(dict(DEMO_EDIT)))
+    log(f"edit (arms -38 mm, waist -50 mm): {edited.seconds['edit']:.2f} s, post-processing "
+        f"{edited.seconds['post']:.2f} s, {edited.post.intersections} intersections")
+    log("")
+    log(format_table(fitted.after, edited.after))
+    disp = np.linalg.norm(edited.layers.skin - fitted.layers.skin, axis=1) * 1000.0
+    legs = leg_skin_vertices(template)
+    files = export_body(out_dir, "before", fitted.layers, template, fmt, fitted.post.full_wrap,
+                        fitted.post.bones)
+    files += export_body(out_dir, "after", edited.layers, template, fmt, edited.post.full_wrap,
+                         edited.post.bones)
+    files.append(_edit_picture(template, fitted, edited, disp, out_dir / "demo.png"))
+    summary = {"sex": model.sex, "method": method, "edit_m": DEMO_EDIT,
+               "fit": fitted.summary(), "edit": edited.summary(),
+               "leg_skin_displacement_mm": {"mean": float(disp[legs].mean()),
+                                            "max": float(disp[legs].max())},
+               "skin_displacement_mm": {"mean": float(disp.mean()), "max": float(disp.max())}}
+    write_text_atomic(out_dir / "demo.json", json.dumps(summary, indent=1))
+    files.append(out_dir / "demo.json")
+    seconds = time.perf_counter() - t0
+    log(f"\nleg skin moved by {disp[legs].mean():.2f} mm on average; wrote {len(files)} files "
+        f"to {out_dir} in {seconds:.1f} s")
+    return MainDemoResult(out_dir, files, summary, seconds)
+
+
+def _edit_picture(template: Template, before, after, disp_mm: np.ndarray, path: Path) -> Path:
+    """Before / after (skin translucent over wrap) and the skin displacement map (Fig. 9)."""
+    from .render import MeshStyle, Panel, render_layers
+
+    bone, skin = (0.945, 0.859, 0.694), (0.698, 0.631, 0.808)
+
+    def body(ly):
+        return [MeshStyle(ly.wrap, template.wrap_faces, color=bone),
+                MeshStyle(ly.skin, template.skin_faces, color=skin, alpha=0.35)]
+
+    hi = max(float(np.percentile(disp_mm, 99.5)), 1.0)
+    panels = [Panel("before (fit)", body(before.layers)), Panel("after edit", body(after.layers)),
+              Panel("skin displacement", [MeshStyle(after.layers.skin, template.skin_faces,
+                                                    scalars=disp_mm, clim=(0.0, hi),
+                                                    cmap="viridis", label="mm")])]
+    return render_layers(path, panels, views=("front", "side"))

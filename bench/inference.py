@@ -1,0 +1,133 @@
+"""Latency of inference on this machine (paper 6.4: < 100 ms fit on an RTX 3090, +700 ms post).
+
+Measures, in one run, per scan (median over the scans):
+
+* ``fit_paper_s``: the paper's / viewer's Adam procedure (z0 = 0, lr 0.075, <= 100 steps);
+* ``fit_fast_s``: ours (encoder start from a guessed wrap, 2 encoder passes, 12 refinement
+  steps), with both methods' skin MAE (and wrap MAE against the ground truth when the scans
+  come from a population);
+* ``decode_s``: one decode of one code; ``post_s`` and each post-processing step
+  (symmetrise + head stitch, smooth, resolve, shrink, bones, checks); ``edit_s``: the whole
+  demo edit (fit, arms -38 mm and waist -50 mm, delta manipulation, post-processing);
+* ``batched_fit_fast_s_per_scan``: the fast fit of all scans in one batch, per scan.
+
+Operators (factorisations) are built before timing; their build time is reported apart.
+Scans: the test split of ``--population DIR`` (ground truth known), else draws of the model.
+
+Run:  .venv/bin/python bench/inference.py --population POP --json bench/results/inference.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+import warnings
+
+import numpy as np
+import torch
+
+from tailorme.edit import EditRequest
+from tailorme.fit import FitConfig, Fitter
+from tailorme.inference import Pipeline
+from tailorme.io import write_text_atomic
+from tailorme.shape_model import TailorMe
+from tailorme.template import load_template
+
+warnings.filterwarnings("ignore", message=".*[Ss]parse.*")
+
+GOALS = {"fit_paper_s": 2.0, "fit_fast_s": 0.5, "post_s": 0.7}
+
+
+def scans_of(args, model, template):
+    if args.population:
+        from tailorme.population import load_folder
+
+        pop, _ = load_folder(args.population, template, sex=model.sex)
+        subs = pop.split(args.split)[:args.n]
+        return [s.layers.skin for s in subs], [s.layers.wrap for s in subs]
+    codes = model.sample(args.n, seed=args.seed)
+    layers = model.decode_layers(codes)
+    return [ly.skin for ly in layers], [ly.wrap for ly in layers]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--sex", default="female")
+    p.add_argument("--model", help="checkpoint (default: the shipped model of --sex)")
+    p.add_argument("--population", help="population folder: fit its --split subjects")
+    p.add_argument("--split", default="test")
+    p.add_argument("--n", type=int, default=5, help="number of scans")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--json")
+    a = p.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    template = load_template()
+    model = TailorMe.load(a.model or a.sex, template, device=a.device)
+    t0 = time.perf_counter()
+    pipe = Pipeline(model).warm()
+    build_s = time.perf_counter() - t0
+    skins, wraps = scans_of(a, model, template)
+    fitters = {m: Fitter(model, FitConfig(method=m)) for m in ("paper", "fast")}
+    fitters["fast"](skins[0])  # warm-up (numba, allocator)
+    rows = []
+    for skin, wrap in zip(skins, wraps):
+        row = {}
+        for m, f in fitters.items():
+            t = time.perf_counter()
+            r = f(skin)
+            row[f"fit_{m}_s"] = time.perf_counter() - t
+            row[f"fit_{m}_skin_mae_mm"] = float(r.skin_mae_mm[0])
+            row[f"fit_{m}_wrap_mae_mm"] = float(1000 * np.abs(r.layers[0].wrap - wrap).mean())
+            row[f"fit_{m}_steps"] = int(r.steps[0])
+        code = r.code
+        t = time.perf_counter()
+        model.decode(code)
+        row["decode_s"] = time.perf_counter() - t
+        from tailorme.layers import Layers
+
+        body = Layers(r.layers[0].wrap, skin)
+        t = time.perf_counter()
+        post = pipe.post(body, scan=skin, resolve="wrap")
+        row["post_s"] = time.perf_counter() - t
+        row.update({f"post_{k}_s": v for k, v in post.seconds.items()})
+        row["post_intersections"] = post.intersections
+        t = time.perf_counter()
+        oc = pipe.edit(skin, EditRequest({"arm_length": -0.038, "waist": -0.05}))
+        row["edit_s"] = time.perf_counter() - t
+        row["edit_only_s"] = oc.seconds["edit"]
+        row["edit_max_error_mm"] = max(abs(v) for v in oc.edit_errors_mm.values())
+        row["edit_intersections"] = oc.post.intersections
+        rows.append(row)
+        print(f"scan {len(rows)}: " + ", ".join(f"{k} {v:.3g}" for k, v in row.items()
+                                               if k.endswith("_s")), file=sys.stderr)
+    t = time.perf_counter()
+    fitters["fast"](np.stack(skins))
+    batched = (time.perf_counter() - t) / len(skins)
+    res = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+    res.update({f"{k}_max": float(np.max([r[k] for r in rows])) for k in
+                ("post_intersections", "edit_intersections", "edit_max_error_mm")})
+    res.update(batched_fit_fast_s_per_scan=batched, operators_build_s=build_s,
+               n_scans=len(rows), scans=("population " + a.split) if a.population else "model",
+               sex=model.sex, device=a.device, threads=torch.get_num_threads(),
+               cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
+               loadavg_1min=os.getloadavg()[0], goals_s=GOALS, per_scan=rows)
+    print(f"{'metric':<32}{'value':>12}{'goal':>10}")
+    for k, v in res.items():
+        if isinstance(v, float):
+            goal = GOALS.get(k)
+            print(f"{k:<32}{v:>12.4g}{'' if goal is None else f'<= {goal:g}':>10}")
+    if a.json:
+        import json
+
+        write_text_atomic(a.json, json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,165 @@
+"""Fitting, editing, sampling and the post-processing chain with the shipped model."""
+
+import numpy as np
+import pytest
+import torch
+
+from tailorme.edit import EditRequest, Editor, leg_skin_vertices
+from tailorme.errors import InvalidInputError
+from tailorme.fit import FitConfig, Fitter
+from tailorme.layers import Layers
+from tailorme.template import N_WRAP
+
+
+@pytest.fixture(scope="module")
+def model(template):
+    from tailorme.shape_model import TailorMe
+
+    torch.manual_seed(0)
+    return TailorMe.load("female", template)
+
+
+@pytest.fixture(scope="module")
+def person(model):
+    """A body the model can represent exactly: a decoded draw from its latent Gaussian."""
+    code = model.sample(1, seed=3)[0]
+    return code, model.decode_layers(code[None])[0]
+
+
+@pytest.fixture(scope="module")
+def fits(model, person):
+    skin = person[1].skin
+    return {m: Fitter(model, FitConfig(method=m))(skin) for m in ("paper", "fast")}
+
+
+def test_shipped_model_loads_with_its_latent_distribution(model):
+    assert model.sex == "female" and model.n_code == 103
+    mean, cov = model.latent_gaussian()
+    assert mean.shape == (103,) and cov.shape == (103, 103)
+    assert np.all(np.linalg.eigvalsh(cov) > -1e-6)
+    # injected slots: skeleton measurements after z_skel, girths after z_soft
+    assert [model.slot(k) for k in model.measurements] == [48, 49, 50, 99, 100, 101, 102]
+    v = np.array([0.5, 0.8])
+    assert np.allclose(model.value("waist", model.zscore("waist", v)), v)
+    with pytest.raises(InvalidInputError, match="unknown measurement 'neck'"):
+        model.slot("neck")
+    a, b = model.sample(4, seed=1), model.sample(4, seed=1)
+    assert np.array_equal(a, b) and not np.allclose(a[0], a[1])
+
+
+def test_fits_recover_a_body_the_model_can_represent(model, person, fits):
+    code, body = person
+    for method, res in fits.items():
+        wrap_mae = 1000 * np.abs(res.layers[0].wrap - body.wrap).mean()
+        assert res.skin_mae_mm[0] < 3.0, (method, res.skin_mae_mm)
+        assert wrap_mae < 6.0, (method, wrap_mae)
+        assert res.code.shape == (1, 103) and np.isfinite(res.code).all()
+    # the viewer's rule stops early, within its 100 steps
+    assert 1 <= fits["paper"].steps[0] <= 100
+    assert fits["fast"].steps[0] == FitConfig().refine_steps
+
+
+def test_batched_fit_equals_single_fits(model, person, fits):
+    skin = person[1].skin
+    other = model.decode_layers(model.sample(1, seed=11))[0].skin
+    both = Fitter(model, FitConfig(method="paper", max_steps=15))(np.stack([skin, other]))
+    one = Fitter(model, FitConfig(method="paper", max_steps=15))(other)
+    assert np.allclose(both.code[1], one.code[0], atol=1e-4)
+    assert both.steps[1] == one.steps[0]
+
+
+def test_fit_rejects_bad_skins(model):
+    f = Fitter(model)
+    with pytest.raises(InvalidInputError, match="23751 vertices"):
+        f(np.zeros((23751, 3)))
+    bad = model.template.mean_skin.copy()
+    bad[5] = np.nan
+    with pytest.raises(InvalidInputError, match="NaN"):
+        f(bad)
+    with pytest.raises(InvalidInputError, match="unknown fit method"):
+        FitConfig(method="lbfgs")
+
+
+def test_measurement_edits_are_met_and_others_held(model, person, fits):
+    ed = Editor(model)
+    code = fits["paper"].code[0]
+    scan = person[1].skin
+    for req in ({"arm_length": -0.038, "waist": -0.05}, {"leg_length": 0.03}, {"hip": 0.04}):
+        res = ed(code, EditRequest(changes=req), scan=scan)
+        for k, v in req.items():
+            assert abs(res.after[k] - res.before[k] - v) < 0.002, (req, res.errors_mm)
+        for k in model.measurements:
+            if k not in req:
+                assert abs(res.after[k] - res.before[k]) < 0.002, (req, k)
+    # an absolute target
+    res = ed(code, EditRequest(targets={"waist": 0.70}), scan=scan)
+    assert abs(res.after["waist"] - 0.70) < 0.002
+
+
+def test_edit_rejects_bad_requests(model, fits):
+    ed = Editor(model)
+    code = fits["paper"].code[0]
+    with pytest.raises(InvalidInputError, match="unknown measurement 'neck'"):
+        ed(code, EditRequest(changes={"neck": 0.01}))
+    with pytest.raises(InvalidInputError, match="metres"):
+        ed(code, EditRequest(targets={"waist": 800.0}))
+    with pytest.raises(InvalidInputError, match="larger than 1 m"):
+        ed(code, EditRequest(changes={"waist": -50.0}))
+    with pytest.raises(InvalidInputError, match="not both"):
+        ed(code, EditRequest(changes={"waist": 0.01}, targets={"waist": 0.8}))
+
+
+def test_arm_edit_is_local(model, person, fits, template):
+    """Shortening the arms by 38 mm leaves the legs (paper Fig. 9: PCA moves them)."""
+    ed = Editor(model)
+    scan = person[1].skin
+    res = ed(fits["paper"].code[0], EditRequest(changes={"arm_length": -0.038}), scan=scan)
+    d = np.linalg.norm(res.layers.skin - scan, axis=1) * 1000
+    assert d[leg_skin_vertices(template)].mean() < 2.0
+    # the scan's head is stitched back: unchanged up to a translation
+    head = template.head
+    moved = res.layers.skin[head] - scan[head]
+    assert np.abs(moved - moved.mean(0)).max() < 0.002
+
+
+def test_delta_manipulation_without_change_returns_the_scan(model, fits, person):
+    ed = Editor(model)
+    scan = person[1].skin + 0.003  # a scan the model does not reproduce exactly
+    res = ed(fits["paper"].code[0], EditRequest(latents={}), scan=scan, hold_others=False)
+    assert np.abs(res.layers.skin - scan).max() < 1e-9
+
+
+def test_post_chain_leaves_no_intersection_by_two_checks(model, template):
+    from tailorme.collision import count_intersections, wrap_clearance
+    from tailorme.post import PostConfig, PostProcessor
+
+    body = model.decode_layers(model.sample(1, seed=5, scale=1.5))[0]
+    # push the wrap out through the skin on the belly: a collision to resolve
+    wrap = body.wrap.copy()
+    belly = np.flatnonzero((np.abs(wrap[:, 1] - 1.0) < 0.05) & (wrap[:, 2] > 0.05))
+    wrap[belly, 2] += 0.02
+    bad = Layers(wrap, body.skin)
+    assert count_intersections(bad.skin, bad.wrap, template) > 0
+    pp = PostProcessor(template, "female", PostConfig(bones=True))
+    res = pp(bad)
+    assert res.intersections == 0 and res.wrap_outside == 0
+    assert wrap_clearance(res.layers.skin, res.layers.wrap, template).max() < 0
+    assert res.bones.shape == (36860, 3) and np.isfinite(res.bones).all()
+    # symmetric mode: the wrap stays, the skin moves out
+    res2 = pp(bad, resolve="skin")
+    assert np.array_equal(res2.layers.wrap, bad.wrap)
+    assert res2.intersections == 0
+    assert np.abs(res2.layers.skin[template.excluded] - bad.skin[template.excluded]).max() < 0.01
+
+
+def test_samples_are_plausible_people(model, template):
+    from tailorme.measure import measure
+
+    codes = model.sample(3, seed=0)
+    for ly in model.decode_layers(codes):
+        m = measure(ly, template)
+        assert 0.55 < m["waist"] < 1.3 and 0.4 < m["arm_length"] < 0.65
+        h = ly.skin[:, 1].max() - ly.skin[:, 1].min()
+        assert 1.4 < h < 1.95
+    assert np.all(model.decode(codes).shape == torch.Size([3, 37143, 3]))
+    assert N_WRAP == 13391
