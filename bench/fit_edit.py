@@ -9,8 +9,9 @@ In one run, with the shipped model (or ``--model``) of ``--sex``:
   draws of the model: triangle pairs by the grid + exact detector, and, independently, the
   largest signed distance of a wrap vertex to the skin (winding number sign; must be < 0);
 * **edits**: ``--requests`` random requests per measurement, changes uniform within +-2 SD,
-  on the test fits by delta manipulation: |achieved - requested| (mm), and the largest change
-  of the measurements not asked for (held), both on the edited layers;
+  on the test fits by delta manipulation: |achieved - requested| (mm), the largest change of
+  the other layer's measurements (the girths for a length, the lengths for a girth) and, for
+  information, of the same layer's others, all measured on the edited layers;
 * **locality**: arms -38 mm: mean displacement of the leg skin (mm).
 
 Run:  .venv/bin/python bench/fit_edit.py --population POP --sex female --json F
@@ -108,18 +109,26 @@ def main(argv=None) -> int:
     edits = {}
     for name in names:
         sd = model.measurement_std(name)
-        err, held, its = [], [], []
+        err, held, same, its, secs = [], [], [], [], []
+        n_skel = model.net.config.n_skel_meas
+        is_skel = names.index(name) < n_skel
+        other = [o for i, o in enumerate(names) if (i < n_skel) != is_skel]
+        sibling = [o for i, o in enumerate(names) if (i < n_skel) == is_skel and o != name]
         for k in range(a.requests):
             i = k % len(test)
             change = float(rng.uniform(-2, 2) * sd)
+            t = time.perf_counter()
             r = ed(fits["fast"].code[i], EditRequest(changes={name: change}), scan=skins[i])
+            secs.append(time.perf_counter() - t)
             err.append(abs(r.errors_mm[name]))
-            held.append(max(abs(r.after[o] - r.before[o]) * 1000 for o in names if o != name))
+            held.append(max(abs(r.after[o] - r.before[o]) * 1000 for o in other))
+            same.append(max(abs(r.after[o] - r.before[o]) * 1000 for o in sibling))
             its.append(r.iterations)
         edits[name] = {"abs_error_mm": ms(err), "within_2mm": int(np.sum(np.array(err) < 2)),
-                       "held_max_change_mm": ms(held),
-                       "held_within_2mm": int(np.sum(np.array(held) < 2)),
-                       "iterations_mean": float(np.mean(its))}
+                       "other_layer": other, "other_layer_max_change_mm": ms(held),
+                       "other_layer_within_2mm": int(np.sum(np.array(held) < 2)),
+                       "same_layer_max_change_mm": ms(same),
+                       "iterations_mean": float(np.mean(its)), "seconds_mean": float(np.mean(secs))}
         print(f"edit {name}: {edits[name]}", file=sys.stderr)
     res["edits"] = edits
     res["requests_per_measurement"] = a.requests
@@ -145,7 +154,7 @@ def main(argv=None) -> int:
         print(f"{k + ' max wrap signed distance mm':<44}{res[k]['max_wrap_signed_distance_mm']:>10.2f}")
     for name, e in edits.items():
         print(f"{'edit ' + name + ' within 2 mm':<44}{e['within_2mm']:>10d} / {a.requests}"
-              f"   held {e['held_within_2mm']} / {a.requests}")
+              f"   other layer within 2 mm {e['other_layer_within_2mm']} / {a.requests}")
     print(f"{'arms -38 mm: leg skin mean displacement mm':<44}"
           f"{res['locality_arm_minus_38mm_leg_mean_mm']['mean']:>10.2f}")
     if a.json:

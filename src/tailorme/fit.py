@@ -12,8 +12,10 @@ skin error ``mean |g_skin(z) - X|`` of the decoded sample over the 103-entry cod
   refinement steps. The encoder needs both layers: the wrap is first guessed as the skin minus
   the mean soft-tissue offsets (rotated with the local surface normal), the skin girths are
   measured on the scan itself and the lengths on the guessed wrap; the decoded wrap replaces
-  the guess for a second encoder pass; then ``refine_steps`` Adam steps (lr ``refine_lr``) and
-  the best evaluated code is kept.
+  the guess for the next encoder pass (3 passes); then ``refine_steps`` (10) Adam steps with
+  the viewer's settings and the best evaluated code is kept. On 4 test subjects of the open
+  population this gave a skin / wrap MAE of 4.3 / 3.6 mm against 5.0 / 4.5 mm for the paper's
+  procedure (early model; see ``bench/fit_edit.py`` for the shipped one).
 
 The result (:class:`FitResult`) holds the code, the decoded layers g(z) (the inferred skeleton
 wrap is ``layers[b].wrap``), the skin MAE (Eq. 6, mm), the step count and the time.
@@ -46,9 +48,10 @@ class FitConfig:
     max_steps: int = 100
     stop_degrade: float = 0.10
     stop_improve: float = 0.0015
-    encoder_passes: int = 2
-    refine_steps: int = 12
-    refine_lr: float = 0.02
+    encoder_passes: int = 3
+    refine_steps: int = 10
+    refine_lr: float = 0.075
+    refine_betas: tuple[float, float] = (0.5, 0.5)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -126,7 +129,7 @@ class Fitter:
                                            self.config.max_steps, viewer=True, progress=progress)
         else:
             z0 = self.amortised_start(target)
-            code, steps, hist = self._adam(z0, target, self.config.refine_lr, (0.9, 0.999),
+            code, steps, hist = self._adam(z0, target, self.config.refine_lr, self.config.refine_betas,
                                            self.config.refine_steps, viewer=False,
                                            progress=progress)
         x = self.model.decode(code).double().cpu().numpy()

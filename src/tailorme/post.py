@@ -86,6 +86,31 @@ class BoneEmbedding:
 SIDES = ("wrap", "skin", "none")
 
 
+def clamp_wrap_inside(skin: np.ndarray, wrap: np.ndarray, template: Template,
+                      margin: float = 0.0025, rounds: int = 5) -> tuple[np.ndarray, int]:
+    """Last resort after the resolve: every wrap vertex of a crossing triangle or outside
+    the skin is projected to ``margin`` beneath the plane of its nearest skin face.
+
+    Returns the cut wrap (13391, 3) and the number of vertices moved (0 when nothing crossed).
+    """
+    from .collision import _nearest_faces, find_intersections, wrap_outside_skin
+    from .geometry import face_normals
+
+    wrap, moved, t = np.array(wrap, dtype=np.float64), 0, template
+    for _ in range(rounds):
+        pairs = find_intersections(skin, wrap, t)
+        bad = np.union1d(np.unique(t.wrap_faces[pairs[:, 1]]), wrap_outside_skin(skin, wrap, t))
+        if not len(bad):
+            break
+        f, _ = _nearest_faces(skin, t.skin_faces, wrap[bad])
+        n = face_normals(skin, t.skin_faces)[f]
+        depth = np.sum((wrap[bad] - skin[t.skin_faces[f, 0]]) * n, axis=1)
+        go = depth > -margin
+        wrap[bad[go]] -= (depth[go] + margin)[:, None] * n[go]
+        moved += int(go.sum())
+    return wrap, moved
+
+
 @dataclass(frozen=True)
 class PostConfig:
     """Settings of :class:`PostProcessor`.
@@ -103,7 +128,8 @@ class PostConfig:
     shrink: bool = True
     bones: bool = True
     bone_centres: int = 3000
-    fallback: bool = True   # a resolve that leaves crossings gets a second round
+    fallback: bool = True   # a resolve that leaves crossings gets a second round, then a
+    #                         clamp of the wrap vertices still crossing (clamp_wrap_inside)
 
     def __post_init__(self):
         if self.resolve not in SIDES:
@@ -125,6 +151,7 @@ class PostResult:
     wrap_outside: int         # wrap vertices outside the skin (winding number)
     report: object | None     # the CollisionReport of the resolve
     fallback_report: object | None = None  # the second round, when the first left crossings
+    clamped: int = 0          # wrap vertices moved by the last-resort clamp
     seconds: dict = field(default_factory=dict)
 
 
@@ -188,11 +215,13 @@ class PostProcessor:
         if cfg.smooth:
             skin = smooth_skin(skin, t)
         lap("smooth")
-        wrap, report, fb = layers.wrap, None, None
+        wrap, report, fb, clamped = layers.wrap, None, None, 0
         if side != "none":
             skin, wrap, report = self._resolve(side, skin, wrap)
             if cfg.fallback and (report.final_intersections or report.final_outside):
                 skin, wrap, fb = self._resolve(side, skin, wrap)
+                if side == "wrap" and (fb.final_intersections or fb.final_outside):
+                    wrap, clamped = clamp_wrap_inside(skin, wrap, t, self.resolver.margin)
         lap("resolve")
         out = Layers(wrap, skin)
         full = out.full_wrap(t, shrink=cfg.shrink)
@@ -202,7 +231,7 @@ class PostProcessor:
         n_int = count_intersections(skin, wrap, t)
         n_out = len(wrap_outside_skin(skin, wrap, t))
         lap("check")
-        return PostResult(out, full, bones, n_int, n_out, report, fb, secs)
+        return PostResult(out, full, bones, n_int, n_out, report, fb, clamped, secs)
 
     def _resolve(self, side, skin, wrap):
         if side == "wrap":
