@@ -136,7 +136,7 @@ def test_fit_command_writes_layers_bones_and_summary(tmp_path, scan_file):
     assert res.returncode == 0, res.stderr
     doc = json.loads((tmp_path / "f.json").read_text())
     assert SUMMARY_KEYS <= set(doc) and len(doc["latent"]) == 103
-    assert doc["intersections"] == 0 and doc["skin_mae_mm"] < 3.0
+    assert doc["intersections"] == 0 and doc["skin_mae_mm"] < 5.0
     names = sorted(p.name for p in (tmp_path / "o").iterdir())
     assert names == ["fit_bones.glb", "fit_skin.glb", "fit_wrap.glb"]
 

@@ -153,11 +153,22 @@ def test_post_chain_leaves_no_intersection_by_two_checks(model, template):
     assert res.intersections == 0 and res.wrap_outside == 0
     assert wrap_clearance(res.layers.skin, res.layers.wrap, template).max() < 0
     assert res.bones.shape == (36860, 3) and np.isfinite(res.bones).all()
-    # symmetric mode: the wrap stays, the skin moves out
-    res2 = pp(bad, resolve="skin")
-    assert np.array_equal(res2.layers.wrap, bad.wrap)
-    assert res2.intersections == 0
-    assert np.abs(res2.layers.skin[template.excluded] - bad.skin[template.excluded]).max() < 0.01
+    assert res.report.initial_intersections > 0
+    # symmetric mode (soft tissue edited over a fixed skeleton): the wrap stays, the skin
+    # moves out where a thinner chest dips 3 mm beneath the ribcage's wrap
+    clean = pp(model.decode_layers(model.sample(1, seed=5))[0]).layers
+    full = clean.full_wrap(template)
+    skin = clean.skin.copy()
+    front = np.flatnonzero((np.abs(skin[:, 1] - 1.22) < 0.07) & (skin[:, 2] > 0.0)
+                           & (np.abs(skin[:, 0]) < 0.12))
+    out = skin[front] - full[front]
+    skin[front] = full[front] - 0.003 * out / np.linalg.norm(out, axis=1, keepdims=True)
+    thin = Layers(clean.wrap, skin)
+    assert count_intersections(thin.skin, thin.wrap, template) > 0
+    res2 = pp(thin, resolve="skin")
+    assert res2.intersections == 0 and res2.wrap_outside == 0
+    assert res2.fallback_report is None and np.array_equal(res2.layers.wrap, thin.wrap)
+    assert np.abs(res2.layers.skin[template.excluded] - skin[template.excluded]).max() < 0.01
 
 
 def test_samples_are_plausible_people(model, template):

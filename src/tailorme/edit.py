@@ -145,17 +145,18 @@ class Editor:
     direction : ``"injected"`` (solve for the injected entries only) or ``"conditional"``
         (move along the population regression of the part's code, see :meth:`directions`)
     local : confine measurement edits to their body region (:func:`region_weights`)
+    smooth : measure the girths after the post-processing's smoothing step
     """
 
     def __init__(self, model, tol: float = 0.0005, max_iter: int = 15, fd_step: float = 0.25,
                  max_step: float = 4.0, direction: str = "injected", local: bool = True,
-                 hold_tol: float = 0.001, hold_cap: float = 0.004):
+                 hold_tol: float = 0.001, hold_cap: float = 0.004, smooth: bool = True):
         if direction not in DIRECTIONS:
             raise InvalidInputError(f"unknown edit direction {direction!r} (use "
                                     f"{' or '.join(DIRECTIONS)})")
         self.model, self.tol, self.max_iter, self.fd_step = model, tol, max_iter, fd_step
         self.max_step, self.direction, self.local = max_step, direction, local
-        self.hold_tol, self.hold_cap = hold_tol, hold_cap
+        self.hold_tol, self.hold_cap, self.smooth = hold_tol, hold_cap, smooth
         self.template = model.template
         self._stitcher = None
 
@@ -183,7 +184,13 @@ class Editor:
         return wraps, skins
 
     def measure(self, wraps, skins) -> np.ndarray:
-        """(K, 7) measurements, model order."""
+        """(K, 7) measurements, model order; with ``smooth`` the girths are taken after the
+        post-processing's smoothing step (what is exported: the decoder's small bumps would
+        otherwise widen the convex-hull girths)."""
+        if self.smooth:
+            from .post import smooth_skin
+
+            skins = np.stack([smooth_skin(s, self.template) for s in skins])
         m = measure_batch(wraps, skins, self.template)
         return np.stack([np.asarray(m[k], dtype=np.float64) for k in self.model.measurements], 1)
 

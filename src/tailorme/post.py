@@ -119,6 +119,9 @@ class PostConfig:
     fit or a skeleton edit); ``"skin"`` keeps the wrap and moves the skin (the symmetric mode,
     for soft tissue edited over a fixed skeleton; the viewer lacks it); ``"none"``.
     ``collision_mode``: ``"paper"`` or ``"viewer"`` (:class:`~tailorme.collision.CollisionResolver`).
+    ``settle``: the resolve stops as soon as nothing crosses, as the paper's does (4-6 outer
+    iterations on fits of the open population, 0.5-0.8 s); the population build settles the
+    colliding vertices to the full 2.5 mm depth instead (13-17 iterations, 1.5-1.9 s).
     """
 
     face_blend: float = FACE_BLEND
@@ -128,8 +131,9 @@ class PostConfig:
     shrink: bool = True
     bones: bool = True
     bone_centres: int = 3000
-    fallback: bool = True   # a resolve that leaves crossings gets a second round, then a
-    #                         clamp of the wrap vertices still crossing (clamp_wrap_inside)
+    settle: bool = False    # stop when collision-free (paper); True: also settle C to the margin
+    fallback: bool = True   # a resolve that leaves crossings gets a second, wrap-side round,
+    #                         then a clamp of the wrap vertices still crossing
 
     def __post_init__(self):
         if self.resolve not in SIDES:
@@ -155,6 +159,10 @@ class PostResult:
     seconds: dict = field(default_factory=dict)
 
 
+def _crossing(report) -> bool:
+    return bool(report.final_intersections or report.final_outside)
+
+
 class PostProcessor:
     """The post-processing chain of paper section 5, operators built once per template/sex."""
 
@@ -167,7 +175,8 @@ class PostProcessor:
         if self._resolver is None:
             from .collision import CollisionResolver
 
-            self._resolver = CollisionResolver(self.template, mode=self.config.collision_mode)
+            self._resolver = CollisionResolver(self.template, mode=self.config.collision_mode,
+                                               settle=self.config.settle)
         return self._resolver
 
     @property
@@ -217,11 +226,17 @@ class PostProcessor:
         lap("smooth")
         wrap, report, fb, clamped = layers.wrap, None, None, 0
         if side != "none":
-            skin, wrap, report = self._resolve(side, skin, wrap)
-            if cfg.fallback and (report.final_intersections or report.final_outside):
-                skin, wrap, fb = self._resolve(side, skin, wrap)
-                if side == "wrap" and (fb.final_intersections or fb.final_outside):
+            s1, w1, report = self._resolve(side, skin, wrap)
+            if cfg.fallback and _crossing(report):
+                # the wrap side is the robust one: a skin-side resolve that failed is
+                # dropped and the wrap resolved instead; then a clamp as the last resort
+                if side == "wrap":
+                    skin, wrap = s1, w1
+                skin, wrap, fb = self._resolve("wrap", skin, wrap)
+                if _crossing(fb):
                     wrap, clamped = clamp_wrap_inside(skin, wrap, t, self.resolver.margin)
+            else:
+                skin, wrap = s1, w1
         lap("resolve")
         out = Layers(wrap, skin)
         full = out.full_wrap(t, shrink=cfg.shrink)
