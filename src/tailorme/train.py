@@ -411,6 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache", help="folder for cached generated samples")
     p.add_argument("--device", default="cpu")
     p.add_argument("--template", help="template folder (default: $TAILORME_TEMPLATE)")
+    p.add_argument("--normalize-by-batch", action="store_true",
+                   help="divide the cross-correlation by the number of pairs (paper silent)")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -424,7 +426,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(sex=a.sex, epochs=a.epochs, lr=a.lr, beta=a.beta, lam=a.lam,
                       quads_per_batch=a.quads, steps_per_epoch=a.steps_per_epoch,
                       max_steps=a.max_steps, seed=a.seed, checkpoint_every=a.checkpoint_every,
-                      num_workers=a.workers, cache_dir=a.cache, device=a.device, quiet=a.quiet)
+                      num_workers=a.workers, cache_dir=a.cache, device=a.device, quiet=a.quiet,
+                      normalize_by_batch=a.normalize_by_batch)
     try:
         template = load_template(a.template)
         pop, report = load_folder(a.population, template, sex=a.sex)
