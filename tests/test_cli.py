@@ -43,6 +43,25 @@ def test_demo_writes_meshes_picture_and_table(tmp_path):
     assert summary["inverted_tets"]["mean_tissue_on_female_skeleton"] <= summary["inverted_tets"]["mean"]
 
 
+def test_main_demo_fits_edits_and_writes_everything(tmp_path):
+    """``tailorme demo``: fit the mean skin, arms -38 mm, waist -50 mm (paper Fig. 9)."""
+    out = tmp_path / "main"
+    res = run("demo", "-o", out)
+    assert res.returncode == 0, res.stderr
+    assert "before mm" in res.stdout and "leg skin moved" in res.stdout
+    names = {p.name for p in out.iterdir()}
+    for stem in ("before", "after"):
+        assert {f"{stem}_skin.obj", f"{stem}_wrap.obj", f"{stem}_bones.obj"} <= names
+    assert (out / "demo.png").stat().st_size > 50_000
+    doc = json.loads((out / "demo.json").read_text())
+    edit = doc["edit"]
+    b, a = edit["measurements_before"], edit["measurements_after"]
+    assert abs(a["arm_length"] - b["arm_length"] + 0.038) < 0.002
+    assert abs(a["waist"] - b["waist"] + 0.05) < 0.002
+    assert edit["intersections"] == 0 and doc["fit"]["intersections"] == 0
+    assert doc["leg_skin_displacement_mm"]["mean"] < 2.0
+
+
 def test_measure_prints_table_and_json(tmp_path, template, mean):
     skin = write_mesh(tmp_path / "skin.ply", mean.skin, template.skin_faces)
     wrap = write_mesh(tmp_path / "wrap.obj", mean.full_wrap(template), template.skin_faces)
