@@ -55,6 +55,7 @@ def main(argv=None) -> int:
     p.add_argument("--model")
     p.add_argument("--samples", type=int, default=200)
     p.add_argument("--requests", type=int, default=50)
+    p.add_argument("--n-test", type=int, default=None, help="first N test subjects only")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json")
     a = p.parse_args(argv)
@@ -64,11 +65,12 @@ def main(argv=None) -> int:
     template = load_template()
     model = TailorMe.load(a.model or a.sex, template)
     pop, _ = load_folder(a.population, template, sex=model.sex)
-    test = pop.split("test")
+    test = pop.split("test")[:a.n_test]
     skins = np.stack([s.layers.skin for s in test])
     wraps = np.stack([s.layers.wrap for s in test])
     post = PostProcessor(template, model.sex).warm()
     res = {"sex": model.sex, "n_test": len(test), "paper": PAPER.get(model.sex)}
+    print(f"{len(test)} test subjects", file=sys.stderr, flush=True)
 
     # fits ---------------------------------------------------------------------------------
     fits = {}
