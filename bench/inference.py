@@ -33,6 +33,7 @@ from tailorme.edit import EditRequest
 from tailorme.fit import FitConfig, Fitter
 from tailorme.inference import Pipeline
 from tailorme.io import write_text_atomic
+from tailorme.layers import Layers
 from tailorme.shape_model import TailorMe
 from tailorme.template import load_template
 
@@ -89,8 +90,6 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         model.decode(code)
         row["decode_s"] = time.perf_counter() - t
-        from tailorme.layers import Layers
-
         body = Layers(r.layers[0].wrap, skin)
         t = time.perf_counter()
         post = pipe.post(body, scan=skin, resolve="wrap")

@@ -231,7 +231,9 @@ class Editor:
             if not 0 <= idx < model.n_code:
                 raise InvalidInputError(f"latent index {idx} out of range 0..{model.n_code - 1}")
             new[idx] = float(v)
-        w0, s0 = self.outputs(code, scan, base)
+        # the output at z~ itself is g(z~), or the scan (the delta is 0): no decode needed
+        w0 = base[None, :N_WRAP]
+        s0 = (base[N_WRAP:] if scan is None else scan)[None]
         before = self.measure(w0, s0)[0]
         goal = before.copy()
         requested = {}
@@ -245,7 +247,8 @@ class Editor:
         solve = asked + self._held(request, hold_others)
         it = 0
         if solve:
-            new, it = self._solve(new, goal, solve, len(asked), scan, base, weights)
+            start = None if request.latents else before  # measured at the solve's start
+            new, it = self._solve(new, goal, start, solve, len(asked), scan, base, weights)
         w, s = self.outputs(new, scan, base, weights)
         after = self.measure(w, s)[0]
         skin = s[0]
@@ -291,7 +294,7 @@ class Editor:
             d[k, j] = 1.0
         return d
 
-    def _solve(self, code, goal, solve, n_asked, scan, base, weights):
+    def _solve(self, code, goal, before, solve, n_asked, scan, base, weights):
         """Levenberg-Marquardt / Broyden on the coefficients of the directions of the
         measurements ``solve`` (the first ``n_asked`` requested, the rest held). Held rows
         weigh half, need only ``hold_tol`` and their residuals are compressed beyond
@@ -319,7 +322,10 @@ class Editor:
             return (r - r0).T / self.fd_step          # d measurement / d coefficient
 
         # first guess: the z-score moves by the requested change over the training SD
-        u = -evaluate(np.zeros((1, k)))[0] / row_w / std
+        if before is None:
+            u = -evaluate(np.zeros((1, k)))[0] / row_w / std
+        else:  # held rows have goal == before: u = 0 there, as the evaluation would give
+            u = (goal[solve] - before[solve]) / std
         r = evaluate(u[None])[0]
         J, fresh, mu, it = jacobian(u, r), True, 1e-3, 1
         while np.any(np.abs(r) >= tols) and it < self.max_iter:

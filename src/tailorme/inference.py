@@ -19,7 +19,7 @@ writes (``skin_mae_mm``, ``latent``, ``measurements_before``, ``measurements_aft
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -127,10 +127,3 @@ class Pipeline:
             if progress is not None:
                 progress(i + 1, n)
         return out
-
-    def with_post(self, **changes) -> "Pipeline":
-        """A pipeline sharing this one's model with other post-processing settings."""
-        p = Pipeline.__new__(Pipeline)
-        p.model, p.fitter, p.editor = self.model, self.fitter, self.editor
-        p.post = PostProcessor(self.template, self.model.sex, replace(self.post.config, **changes))
-        return p

@@ -115,21 +115,24 @@ class TailorMe:
         k, s, n_skel = names.index(name), self.layout.slices, self.net.config.n_skel_meas
         return (s["m_skel"].start + k) if k < n_skel else (s["m_soft"].start + k - n_skel)
 
+    def _index(self, name: str) -> int:
+        """Position of ``name`` in :attr:`measurements` (unknown names fail as in :meth:`slot`)."""
+        self.slot(name)
+        return self.measurements.index(name)
+
     def zscore(self, name: str, value_m) -> np.ndarray:
         """z-score of measurement ``name`` (metres) as the code holds it."""
-        k = self.measurements.index(name) if name in self.measurements else self.slot(name)
+        k = self._index(name)
         return (np.asarray(value_m) - float(self.net.m_mean[k])) / float(self.net.m_std[k])
 
     def value(self, name: str, z) -> np.ndarray:
         """Inverse of :meth:`zscore`: metres."""
-        self.slot(name)
-        k = self.measurements.index(name)
+        k = self._index(name)
         return np.asarray(z) * float(self.net.m_std[k]) + float(self.net.m_mean[k])
 
     def measurement_std(self, name: str) -> float:
         """Training-population SD of measurement ``name`` (metres)."""
-        self.slot(name)
-        return float(self.net.m_std[self.measurements.index(name)])
+        return float(self.net.m_std[self._index(name)])
 
     # network ------------------------------------------------------------------------------
     def decode(self, code, grad: bool = False) -> torch.Tensor:
