@@ -3,7 +3,7 @@
 For held-out subjects i, j of the open population the generator can produce "the soft tissue
 of i on the skeleton of j" directly (skeletal parameters of j, soft-tissue parameters of i).
 This bench transfers subject i's tissue onto subject j's skeleton with both frame variants of
-:class:`tailorme.transfer.VolumetricTransfer` and compares with that ground truth: mean and
+:class:`tailorme.population.transfer.VolumetricTransfer` and compares with that ground truth: mean and
 p95 vertex error (mm) on the skin outside E, and the error of each circumference.
 
     .venv/bin/python bench/cartesian_fidelity.py --json bench/results/cartesian_fidelity.json
@@ -19,16 +19,16 @@ import warnings
 
 import numpy as np
 
-from tailorme.io import write_text_atomic
+from tailorme.core.io import write_text_atomic
 
 warnings.filterwarnings("ignore")
 
 
 def fidelity(template, sex: str, n: int, seed: int) -> dict:
-    from tailorme.anny_population import (AnnyPopulation, PopulationConfig, sample_parameters,
+    from tailorme.population.anny import (AnnyPopulation, PopulationConfig, sample_parameters,
                                           take)
-    from tailorme.measure import SKIN_MEASUREMENTS, measure_batch
-    from tailorme.transfer import VolumetricTransfer
+    from tailorme.core.measure import SKIN_MEASUREMENTS, measure_batch
+    from tailorme.population.transfer import VolumetricTransfer
 
     t0 = time.perf_counter()
     gen = AnnyPopulation(template, sex)
@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1000, help="seed of the held-out subjects")
     ap.add_argument("--sex", nargs="+", default=["female", "male"])
     args = ap.parse_args(argv)
-    from tailorme.template import load_template
+    from tailorme.core.template import load_template
 
     template = load_template()
     results = {"goal": "transfer vs ground truth mean skin error < 5 mm", "sexes": {}}

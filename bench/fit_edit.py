@@ -27,14 +27,14 @@ import warnings
 
 import numpy as np
 
-from tailorme.collision import wrap_clearance
-from tailorme.edit import EditRequest, Editor, leg_skin_vertices
-from tailorme.fit import FitConfig, Fitter
-from tailorme.io import write_text_atomic
-from tailorme.layers import Layers
-from tailorme.post import PostProcessor
-from tailorme.shape_model import TailorMe
-from tailorme.template import load_template
+from tailorme.core.collision import wrap_clearance
+from tailorme.shape.edit import EditRequest, Editor, leg_skin_vertices
+from tailorme.shape.fit import FitConfig, Fitter
+from tailorme.core.io import write_text_atomic
+from tailorme.core.layers import Layers
+from tailorme.shape.post import PostProcessor
+from tailorme.shape.model import TailorMe
+from tailorme.core.template import load_template
 
 warnings.filterwarnings("ignore", message=".*[Ss]parse.*")
 
@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json")
     a = p.parse_args(argv)
-    from tailorme.population import load_folder
+    from tailorme.population.subjects import load_folder
 
     t_all = time.perf_counter()
     template = load_template()

@@ -29,13 +29,13 @@ import warnings
 import numpy as np
 import torch
 
-from tailorme.edit import EditRequest
-from tailorme.fit import FitConfig, Fitter
-from tailorme.inference import Pipeline
-from tailorme.io import write_text_atomic
-from tailorme.layers import Layers
-from tailorme.shape_model import TailorMe
-from tailorme.template import load_template
+from tailorme.shape.edit import EditRequest
+from tailorme.shape.fit import FitConfig, Fitter
+from tailorme.shape.pipeline import Pipeline
+from tailorme.core.io import write_text_atomic
+from tailorme.core.layers import Layers
+from tailorme.shape.model import TailorMe
+from tailorme.core.template import load_template
 
 warnings.filterwarnings("ignore", message=".*[Ss]parse.*")
 
@@ -44,7 +44,7 @@ GOALS = {"fit_paper_s": 2.0, "fit_fast_s": 0.5, "post_s": 0.7}
 
 def scans_of(args, model, template):
     if args.population:
-        from tailorme.population import load_folder
+        from tailorme.population.subjects import load_folder
 
         pop, _ = load_folder(args.population, template, sex=model.sex)
         subs = pop.split(args.split)[:args.n]

@@ -1,6 +1,6 @@
 """Open Anny population: build time, distributions, skeleton/rig agreement, collisions.
 
-Builds ``--n`` subjects per sex with :func:`tailorme.anny_population.build_population` (after
+Builds ``--n`` subjects per sex with :func:`tailorme.population.anny.build_population` (after
 the one-time correspondence), then reports what the population issue asks for: build time,
 stature / BMI / waist-to-height and the seven measurements per sex, the correlation of the
 wrap's arm and leg lengths with Anny's rig joint distances, the skin/wrap intersection count
@@ -20,15 +20,15 @@ import warnings
 
 import numpy as np
 
-from tailorme.io import write_text_atomic
+from tailorme.core.io import write_text_atomic
 
 warnings.filterwarnings("ignore")
 
 
 def run(template, sex: str, n: int, seed: int, out_dir: str | None) -> dict:
-    from tailorme.anny_population import AnnyPopulation, PopulationConfig, build_population
-    from tailorme.collision import count_intersections, wrap_outside_skin
-    from tailorme.population import describe
+    from tailorme.population.anny import AnnyPopulation, PopulationConfig, build_population
+    from tailorme.core.collision import count_intersections, wrap_outside_skin
+    from tailorme.population.subjects import describe
 
     t0 = time.perf_counter()
     AnnyPopulation(template, sex)  # one-time parts: correspondence (cached), Anny, RBF
@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sex", nargs="+", default=["female", "male"])
     ap.add_argument("--save", help="also write the populations under this folder")
     args = ap.parse_args(argv)
-    from tailorme.template import load_template
+    from tailorme.core.template import load_template
 
     template = load_template()
     results = {"targets": {"build_s": "< 600 per sex on 2 cores",

@@ -1,6 +1,6 @@
 """Training throughput (samples/s) of the TailorMe model on this machine, with the real pipeline.
 
-Runs :func:`tailorme.train.train` for a few steps per setting (quadruplets per batch, DataLoader
+Runs :func:`tailorme.learn.train.train` for a few steps per setting (quadruplets per batch, DataLoader
 workers) on a population folder, or by default on a small synthetic population (smooth
 deformations of the template mean, no Anny needed), and reports the median samples/s of the
 steps after the first. Every sample is generated on the fly by the volumetric transfer, as in
@@ -22,15 +22,15 @@ import warnings
 
 import numpy as np
 
-from tailorme.io import write_text_atomic
+from tailorme.core.io import write_text_atomic
 
 warnings.filterwarnings("ignore")
 
 
 def synthetic_population(template, n: int = 12):
     """``n`` bodies: the mean under smooth random warps and scalings (wrap and skin alike)."""
-    from tailorme.layers import Layers
-    from tailorme.population import Population, Subject, assign_splits
+    from tailorme.core.layers import Layers
+    from tailorme.population.subjects import Population, Subject, assign_splits
 
     rng = np.random.default_rng(0)
     mean = Layers.mean(template)
@@ -49,7 +49,7 @@ def synthetic_population(template, n: int = 12):
 
 
 def run(population, template, quads: int, workers: int, steps: int, device: str) -> dict:
-    from tailorme.train import TrainConfig, train
+    from tailorme.learn.train import TrainConfig, train
 
     with tempfile.TemporaryDirectory() as out:
         cfg = TrainConfig(sex=population.sex, epochs=1, quads_per_batch=quads,
@@ -75,11 +75,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import torch
 
-    from tailorme.template import load_template
+    from tailorme.core.template import load_template
 
     template = load_template()
     if args.population:
-        from tailorme.population import load_folder
+        from tailorme.population.subjects import load_folder
 
         population, _ = load_folder(args.population, template)
     else:

@@ -2,7 +2,7 @@
 
 Measures, in one run:
 
-* the build of :class:`tailorme.transfer.VolumetricTransfer` (G, D, A = G^T D G, Dirichlet
+* the build of :class:`tailorme.population.transfer.VolumetricTransfer` (G, D, A = G^T D G, Dirichlet
   split, Cholesky factorisation of A_ff), with a cold and a warm soft-tissue split cache;
 * the prefactored batched transfer over N distinct random pairs (pairs/s), a quadruplet
   batch (2 tissue x 2 skeleton donors per 4 pairs, donors shared as in the training loader),
@@ -34,7 +34,7 @@ import scipy
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from tailorme.io import write_text_atomic
+from tailorme.core.io import write_text_atomic
 
 warnings.filterwarnings("ignore", message=".*[Ss]parse.*")  # torch's beta-state CSR notices
 
@@ -77,8 +77,8 @@ def random_body(T, mean, center, rng, tissue: bool):
     """A body derived from the mean: anisotropic scaling about the pelvis and a smooth warp,
     the same map for wrap and skin. Tissue donors also get a smooth, non-negative extra
     tissue thickness (0-8 mm along the skin normal)."""
-    from tailorme.geometry import vertex_normals
-    from tailorme.layers import Layers
+    from tailorme.mesh.geometry import vertex_normals
+    from tailorme.core.layers import Layers
 
     s = 1.0 + rng.uniform(-0.08, 0.08, size=3)
     warp = random_warp(rng)
@@ -119,7 +119,7 @@ def frames(x: np.ndarray, tri: np.ndarray) -> np.ndarray:
 def naive_transfer(T, tets, tet_prism, weights, src, dst, timings=None, frames_of="source"):
     """Skin (23752, 3) of tissue donor ``src`` on skeleton donor ``dst`` ((37143, 3) samples),
     everything assembled from scratch and solved with spsolve."""
-    from tailorme.template import N_SAMPLE, N_WRAP
+    from tailorme.core.template import N_SAMPLE, N_WRAP
 
     t0 = time.perf_counter()
     x_mu = np.concatenate([T.mean_wrap, T.mean_skin])
@@ -177,8 +177,8 @@ def fast_stages(vt, tissues, skeletons):
     """Run the fast path on lists of Layers stage by stage; returns (skins, {stage: s})."""
     import torch
 
-    from tailorme._kernels import rotated_prisms
-    from tailorme.template import N_WRAP
+    from tailorme.mesh.kernels import rotated_prisms
+    from tailorme.core.template import N_WRAP
 
     st = {}
     t = time.perf_counter()
@@ -270,12 +270,12 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
         numba.set_num_threads(args.threads)
 
-    from tailorme._kernels import rotated_prisms
-    from tailorme.layers import Layers
-    from tailorme.soft_tissue import soft_tissue_layer
-    from tailorme.solvers import SPDSolver
-    from tailorme.template import load_template
-    from tailorme.transfer import VolumetricTransfer, inside_fraction
+    from tailorme.mesh.kernels import rotated_prisms
+    from tailorme.core.layers import Layers
+    from tailorme.population.soft_tissue import soft_tissue_layer
+    from tailorme.mesh.solvers import SPDSolver
+    from tailorme.core.template import load_template
+    from tailorme.population.transfer import VolumetricTransfer, inside_fraction
 
     res: dict = {}
     load_start = os.getloadavg()

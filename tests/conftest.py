@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from tailorme.layers import Layers
-from tailorme.template import load_template
+from tailorme.core.layers import Layers
+from tailorme.core.template import load_template
 
 
 
@@ -34,21 +34,21 @@ def mean(template):
 
 @pytest.fixture(scope="session")
 def vt(template):
-    from tailorme.transfer import VolumetricTransfer
+    from tailorme.population.transfer import VolumetricTransfer
 
     return VolumetricTransfer(template)
 
 
 @pytest.fixture(scope="session")
 def vt_source(template):
-    from tailorme.transfer import VolumetricTransfer
+    from tailorme.population.transfer import VolumetricTransfer
 
     return VolumetricTransfer(template, frames="source")
 
 
 @pytest.fixture(scope="session")
 def vt_paper(template):
-    from tailorme.transfer import VolumetricTransfer
+    from tailorme.population.transfer import VolumetricTransfer
 
     return VolumetricTransfer(template, frames="mean")
 

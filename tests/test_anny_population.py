@@ -1,4 +1,4 @@
-"""The open Anny population (tailorme.anny_population): a handful of male subjects.
+"""The open Anny population (tailorme.population.anny): a handful of male subjects.
 
 The 200-subject builds per sex are benchmarks (bench/results/population_*.json).
 """
@@ -10,9 +10,9 @@ import pytest
 
 pytest.importorskip("anny")
 
-from tailorme import anny_population as AP  # noqa: E402
-from tailorme.collision import count_intersections, wrap_clearance, wrap_outside_skin  # noqa
-from tailorme.population import stature_stats  # noqa: E402
+from tailorme.population import anny as AP  # noqa: E402
+from tailorme.core.collision import count_intersections, wrap_clearance, wrap_outside_skin  # noqa
+from tailorme.population.subjects import stature_stats  # noqa: E402
 
 SEX = "male"
 
@@ -92,7 +92,7 @@ def test_equal_skeletal_parameters_give_identical_wraps(few, gen):
 
 
 def test_wrap_lengths_track_the_rig(gen, params, template):
-    from tailorme.measure import measure_wrap
+    from tailorme.core.measure import measure_wrap
 
     idx = np.argsort(params["skeletal"]["height"])[[0, 50, 100, 150, 199]]
     sk, so = AP.take(params["skeletal"], idx), AP.take(params["soft"], idx)

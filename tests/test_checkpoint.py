@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from tailorme import checkpoint as C
-from tailorme import hierarchy as H
+from tailorme.learn import checkpoint as C
+from tailorme.learn import hierarchy as H
 from tailorme.errors import TailorMeError
-from tailorme.model import TailorMeNet
+from tailorme.learn.network import TailorMeNet
 
 
 @pytest.fixture(scope="module")
@@ -154,10 +154,10 @@ def test_state_round_trip(net, template, tmp_path):
 
 
 def test_hyperparameter_search_one_trial(mean, template, tmp_path):
-    """tailorme.train.search (Optuna, SQLite storage): one 1-step trial, recorded and loadable."""
+    """tailorme.learn.train.search (Optuna, SQLite storage): one 1-step trial, recorded and loadable."""
     optuna = pytest.importorskip("optuna")
-    from tailorme.population import Population, Subject
-    from tailorme.train import TrainConfig, search
+    from tailorme.population.subjects import Population, Subject
+    from tailorme.learn.train import TrainConfig, search
 
     subs = tuple(Subject(f"s{i}", "male", mean.scaled([1 + 0.01 * i, 1 - 0.01 * i, 1]), {}, sp)
                  for i, sp in enumerate(["train", "train", "train", "val"]))
@@ -178,8 +178,8 @@ def test_dataloader_worker_batches_match(mean, template):
     own transfer and yields exactly the batches of the main process."""
     from torch.utils.data import DataLoader
 
-    from tailorme.data import make_dataset
-    from tailorme.population import Population, Subject
+    from tailorme.learn.data import make_dataset
+    from tailorme.population.subjects import Population, Subject
 
     subs = tuple(Subject(f"s{i}", "female", mean.scaled([1 + 0.01 * i, 1 - 0.01 * i, 1]), {},
                          "train") for i in range(3))

@@ -8,13 +8,13 @@ import sys
 import numpy as np
 import pytest
 
-from tailorme.io import read_mesh, write_mesh
+from tailorme.core.io import read_mesh, write_mesh
 
 
 def run(*args, env=None, cwd=None):
     e = dict(os.environ)
     e.update(env or {})
-    return subprocess.run([sys.executable, "-m", "tailorme.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "tailorme.app.cli", *map(str, args)],
                           capture_output=True, text=True, env=e, cwd=cwd, timeout=300)
 
 
@@ -138,7 +138,7 @@ def test_evaluate_bad_checkpoint_is_one_line_exit_2(tmp_path):
 
 @pytest.fixture(scope="module")
 def scan_file(tmp_path_factory, template):
-    from tailorme.shape_model import TailorMe
+    from tailorme.shape.model import TailorMe
 
     m = TailorMe.load("female", template)
     skin = m.decode_layers(m.sample(1, seed=2))[0].skin

@@ -1,4 +1,4 @@
-"""Layer intersection detection and resolution (paper section 5.2, tailorme.collision)."""
+"""Layer intersection detection and resolution (paper section 5.2, tailorme.core.collision)."""
 
 import time
 
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from tailorme import collision as C
+from tailorme.core import collision as C
 from tailorme.errors import InvalidInputError
-from tailorme.geometry import vertex_normals
-from tailorme.layers import Layers
+from tailorme.mesh.geometry import vertex_normals
+from tailorme.core.layers import Layers
 from meshes import icosphere
 
 

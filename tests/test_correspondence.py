@@ -1,4 +1,4 @@
-"""Anny <-> template correspondence (tailorme.correspondence).
+"""Anny <-> template correspondence (tailorme.population.correspondence).
 
 The registration is cached in ~/.cache/tailorme (not the per-session test cache), so that it is
 computed once per machine (about a minute on 2 cores, plus Anny's own one-time model build).
@@ -14,7 +14,7 @@ import pytest
 anny = pytest.importorskip("anny")
 torch = pytest.importorskip("torch")
 
-from tailorme import correspondence as C  # noqa: E402
+from tailorme.population import correspondence as C  # noqa: E402
 
 CACHE = Path.home() / ".cache" / "tailorme"
 SEX = "male"
@@ -57,7 +57,7 @@ def test_correspondence_arrays(corr, template):
     assert corr.offsets.shape == (n,) and corr.pose.shape == (104, 4, 4)
     assert np.allclose(corr.barycentrics.sum(1), 1.0)
     assert corr.face_ids.min() >= 0 and corr.face_ids.max() < len(C._parts(C.anny_model())["faces"])
-    assert template._cache[("anny_corr", SEX)] is corr
+    assert template.derived(("anny_corr", SEX), lambda: None) is corr
 
 
 def test_reference_reproduces_registered_shape(corr, template):
@@ -163,18 +163,19 @@ def test_corrupt_cache_is_recomputed(corr, template, tmp_path, monkeypatch, dama
             np.savez(fh, **z)
     calls = []
     monkeypatch.setattr(C, "_register", lambda t, s, verbose=False: calls.append(s) or corr)
-    saved = template._cache.pop(("anny_corr", SEX))
+    saved = template.forget(("anny_corr", SEX))
     try:
         with warnings.catch_warnings(record=True) as w:
             warnings.simplefilter("always")
             got = C.correspondence(template, SEX, cache_dir=tmp_path)
         assert calls == [SEX] and got is corr
         assert any("unreadable" in str(x.message) for x in w)
-        template._cache.pop(("anny_corr", SEX))
+        template.forget(("anny_corr", SEX))
         again = C.correspondence(template, SEX, cache_dir=tmp_path)  # rewritten, loads
         assert np.array_equal(again.face_ids, corr.face_ids) and calls == [SEX]
     finally:
-        template._cache[("anny_corr", SEX)] = saved
+        template.forget(("anny_corr", SEX))
+        template.derived(("anny_corr", SEX), lambda: saved)
 
 
 @pytest.mark.slow

@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from tailorme.export import export_body, read_glb, write_glb
-from tailorme.io import read_mesh
-from tailorme.layers import Layers
+from tailorme.shape.export import export_body, read_glb, write_glb
+from tailorme.core.io import read_mesh
+from tailorme.core.layers import Layers
 
 
 def test_glb_round_trip_keeps_named_parts(tmp_path):

@@ -6,11 +6,11 @@ import scipy.sparse as sp
 import torch
 from scipy.spatial import cKDTree
 
-from tailorme import hierarchy as H
-from tailorme import decimate as D
-from tailorme.geometry import adjacency, vertex_normals
-from tailorme.model import pool_down, pool_up
-from tailorme.template import N_SAMPLE, N_SKIN, N_WRAP
+from tailorme.learn import hierarchy as H
+from tailorme.mesh import decimate as D
+from tailorme.mesh.geometry import adjacency, vertex_normals
+from tailorme.learn.network import pool_down, pool_up
+from tailorme.core.template import N_SAMPLE, N_SKIN, N_WRAP
 from meshes import icosphere
 
 
@@ -182,7 +182,7 @@ def test_template_hierarchy_shapes(real, template):
 
 
 def test_template_cache(real, template):
-    template._cache.pop("hierarchy")
+    template.forget("hierarchy")
     again = H.hierarchy(template)  # from the on-disk cache
     assert again is not real and again.key == real.key
     np.testing.assert_array_equal(again.up_index[0], real.up_index[0])

@@ -4,16 +4,16 @@ import numpy as np
 import pytest
 import torch
 
-from tailorme.edit import EditRequest, Editor, leg_skin_vertices
+from tailorme.shape.edit import EditRequest, Editor, leg_skin_vertices
 from tailorme.errors import InvalidInputError
-from tailorme.fit import FitConfig, Fitter
-from tailorme.layers import Layers
-from tailorme.template import N_WRAP
+from tailorme.shape.fit import FitConfig, Fitter
+from tailorme.core.layers import Layers
+from tailorme.core.template import N_WRAP
 
 
 @pytest.fixture(scope="module")
 def model(template):
-    from tailorme.shape_model import TailorMe
+    from tailorme.shape.model import TailorMe
 
     torch.manual_seed(0)
     return TailorMe.load("female", template)
@@ -138,8 +138,8 @@ def test_delta_manipulation_without_change_returns_the_scan(model, fits, person)
 
 
 def test_post_chain_leaves_no_intersection_by_two_checks(model, template):
-    from tailorme.collision import count_intersections, wrap_clearance
-    from tailorme.post import PostConfig, PostProcessor
+    from tailorme.core.collision import count_intersections, wrap_clearance
+    from tailorme.shape.post import PostConfig, PostProcessor
 
     body = model.decode_layers(model.sample(1, seed=5, scale=1.5))[0]
     # push the wrap out through the skin on the belly: a collision to resolve
@@ -176,7 +176,7 @@ def test_post_chain_leaves_no_intersection_by_two_checks(model, template):
 
 
 def test_samples_are_plausible_people(model, template):
-    from tailorme.measure import measure
+    from tailorme.core.measure import measure
 
     codes = model.sample(3, seed=0)
     for ly in model.decode_layers(codes):

@@ -1,11 +1,11 @@
-"""Measurements (tailorme.measure) on the real template: values, invariances, paths, errors."""
+"""Measurements (tailorme.core.measure) on the real template: values, invariances, paths, errors."""
 
 import numpy as np
 import pytest
 
 from tailorme.errors import InvalidInputError
-from tailorme.layers import Layers
-from tailorme.measure import (MEASUREMENTS, SKIN_MEASUREMENTS, WRAP_MEASUREMENTS, format_table,
+from tailorme.core.layers import Layers
+from tailorme.core.measure import (MEASUREMENTS, SKIN_MEASUREMENTS, WRAP_MEASUREMENTS, format_table,
                               measure, measure_batch, measure_skin, measure_wrap,
                               wrap_lengths_torch)
 
@@ -27,12 +27,12 @@ def test_keys_and_order(m0, template, mean):
     assert tuple(measure_wrap(mean.wrap, template)) == WRAP_MEASUREMENTS
     assert tuple(measure_skin(mean.skin, template)) == SKIN_MEASUREMENTS
     assert all(isinstance(v, float) for v in m0.values())
-    assert "measure_rings" in template._cache  # template data built once, kept on the template
+    assert template.has_derived("measure_rings")  # template data built once, kept on the template
 
 
 def test_template_landmarks_are_anatomical(template):
     """Bone landmarks carried to the mean skin come in anatomical order; joints are sane."""
-    from tailorme.measure import _JOINTS, _rig
+    from tailorme.core.measure import _JOINTS, _rig
 
     rig = _rig(template)
     assert _rig(template) is rig                      # built once per template
@@ -74,7 +74,7 @@ def test_girths_match_exact_hull_perimeter(template, mean):
     """The support-polygon perimeter equals scipy's convex hull of the same section."""
     from scipy.spatial import ConvexHull
 
-    from tailorme.measure import _perimeter, _rig, _Sections
+    from tailorme.core.measure import _perimeter, _rig, _Sections
 
     sec = _Sections(mean.skin[None], _rig(template).edges)
     x, z, ok = sec.cut(np.array([[0.9, 1.0, 1.12, 1.23]]))

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from tailorme import hierarchy as H
-from tailorme.latent import (LatentLayout, build_code, cross_correlation, quadruplet_loss,
+from tailorme.learn import hierarchy as H
+from tailorme.learn.latent import (LatentLayout, build_code, cross_correlation, quadruplet_loss,
                              reconstruction_loss, redundancy_loss, split_code, split_quadruplets)
-from tailorme.model import (ModelConfig, SpiralConv, TailorMeNet, count_parameters,
+from tailorme.learn.network import (ModelConfig, SpiralConv, TailorMeNet, count_parameters,
                             param_count_formula, spiral_conv)
-from tailorme.template import N_SAMPLE
+from tailorme.core.template import N_SAMPLE
 
 # two hand-computed examples (rows = batch b, columns = latent i)
 A2 = [[1.0, 0.0], [0.0, 1.0]]
@@ -218,7 +218,7 @@ def test_template_network(template):
 def test_gather_csr_backward_matches_index_select():
     """The CSR backward of the spiral / up-sampling gather equals index_select's scatter-add,
     including input rows no index refers to."""
-    from tailorme.model import gather, transpose_csr
+    from tailorme.learn.network import gather, transpose_csr
 
     g = torch.Generator().manual_seed(0)
     index = torch.randint(0, 7, (40,), generator=g)  # rows 7..9 of x are never gathered

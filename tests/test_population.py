@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from tailorme.errors import InvalidInputError
-from tailorme.io import write_mesh
-from tailorme.population import Population, Subject, assign_splits, load_folder, split_counts
+from tailorme.core.io import write_mesh
+from tailorme.population.subjects import Population, Subject, assign_splits, load_folder, split_counts
 
 
 def test_split_counts_follow_the_paper():

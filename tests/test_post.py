@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from tailorme.layers import Layers
-from tailorme.post import BoneEmbedding, smooth_skin, symmetrize_face
+from tailorme.core.layers import Layers
+from tailorme.shape.post import BoneEmbedding, smooth_skin, symmetrize_face
 
 
 def test_face_symmetry_halves_the_y_asymmetry(template, mean):
@@ -49,7 +49,7 @@ def test_bones_follow_the_wrap(template, bones):
 
 
 def test_bones_embedded_in_the_mean_stay_inside_its_skin(template, mean, bones):
-    from tailorme.collision import winding_number
+    from tailorme.core.collision import winding_number
 
     b = bones(mean)
     inside = np.abs(winding_number(mean.skin, template.skin_faces, b)) > 0.5

@@ -1,6 +1,6 @@
 import numpy as np
 
-from tailorme.rbf import TriharmonicWarp, farthest_point_sampling
+from tailorme.mesh.rbf import TriharmonicWarp, farthest_point_sampling
 
 
 def test_fps_spreads_and_is_deterministic():

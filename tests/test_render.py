@@ -1,4 +1,4 @@
-"""Tests of tailorme.render: PNG size, content, orientation, colour maps, input errors."""
+"""Tests of tailorme.core.render: PNG size, content, orientation, colour maps, input errors."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from matplotlib.image import imread
 
 from tailorme.errors import InvalidInputError, TemplateNotFoundError
-from tailorme.render import (SKIN_COLOR, WRAP_COLOR, MeshStyle, Panel, render_layers)
+from tailorme.core.render import (SKIN_COLOR, WRAP_COLOR, MeshStyle, Panel, render_layers)
 from meshes import icosphere
 
 
@@ -124,7 +124,7 @@ def test_colour_map_varies(tmp_path):
 
 
 def test_template_skin_and_wrap(tmp_path):
-    from tailorme.template import load_template
+    from tailorme.core.template import load_template
 
     try:
         T = load_template()

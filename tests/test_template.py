@@ -3,8 +3,8 @@ import pytest
 
 from tailorme import Layers, TemplateNotFoundError, load_template
 from tailorme.errors import InvalidInputError, MeshFormatError
-from tailorme.io import read_mesh, read_ndar, read_sel, read_vw, write_mesh
-from tailorme.template import N_SAMPLE, REQUIRED_FILES
+from tailorme.core.io import read_mesh, read_ndar, read_sel, read_vw, write_mesh
+from tailorme.core.template import N_SAMPLE, REQUIRED_FILES
 
 
 def test_counts(template):

@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 import torch
 
-from tailorme import checkpoint as C
-from tailorme.data import (epoch_quadruplets, make_dataset, quadruplet_pairs)
-from tailorme.population import Population, Subject
-from tailorme.template import N_WRAP
-from tailorme.train import TrainConfig, train
+from tailorme.learn import checkpoint as C
+from tailorme.learn.data import (epoch_quadruplets, make_dataset, quadruplet_pairs)
+from tailorme.population.subjects import Population, Subject
+from tailorme.core.template import N_WRAP
+from tailorme.learn.train import TrainConfig, train
 
 SPLITS = ["train"] * 4 + ["val", "test", "test"]
 
@@ -141,7 +141,7 @@ def test_train_resume_after_kill_and_evaluate(pop, template, tmp_path):
     assert ck.provenance["hyperparameters"]["lr"] == 1.71e-4 and ck.provenance["seed"] == 3
     assert ck.meta["extra"]["val_mae_mm"] > 0
 
-    from tailorme.evaluate import evaluate
+    from tailorme.learn.evaluate import evaluate
 
     out = evaluate(ck, pop, "test", json_path=tmp_path / "eval.json",
                    png_path=tmp_path / "eval.png", template=template, n_quads=2)
@@ -173,7 +173,7 @@ def test_ddp_two_processes(pop, template, tmp_path):
     pop.save(tmp_path / "pop", template)
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2",
-           "--master-addr=127.0.0.1", f"--master-port={_free_port()}", "-m", "tailorme.train",
+           "--master-addr=127.0.0.1", f"--master-port={_free_port()}", "-m", "tailorme.learn.train",
            "--population", str(tmp_path / "pop"), "--sex", "female", "--epochs", "1",
            "--steps-per-epoch", "2", "--quads", "1", "--out", str(out), "--quiet"]
     env = dict(os.environ, OMP_NUM_THREADS="1")

@@ -3,9 +3,9 @@ import pytest
 
 from tailorme import Layers
 from tailorme.errors import InvalidInputError
-from tailorme.geometry import vertex_normals
-from tailorme.soft_tissue import soft_tissue_layer, tet_volumes
-from tailorme.transfer import VolumetricTransfer
+from tailorme.mesh.geometry import vertex_normals
+from tailorme.population.soft_tissue import soft_tissue_layer, tet_volumes
+from tailorme.population.transfer import VolumetricTransfer
 
 
 def free_mask(template):
@@ -73,7 +73,7 @@ def test_thickened_tissue_transfers_back(template, vt, mean):
     # incompatibility decays exponentially (0.2 mm at 2 blend widths) and vanishes beyond 4
     out = vt(thick, mean)
     err = np.linalg.norm(out.skin - thick.skin, axis=1)
-    from tailorme.geometry import geodesic_distance_to
+    from tailorme.mesh.geometry import geodesic_distance_to
     d = geodesic_distance_to(template.mean_skin, template.skin_faces, template.excluded)
     assert err[d > 4 * vt.blend_width].max() < 1e-6
     assert np.median(err[d > vt.blend_width]) < 1e-9

@@ -1,16 +1,61 @@
 """tailorme: the TailorMe anatomically constrained volumetric human shape model, in Python.
 
-Data flows population -> Cartesian product (volumetric deformation transfer) -> latent model
--> fit/edit -> post-processing -> export. The unit that flows is :class:`Layers`.
+Data flows scan -> template topology -> latent model (fit, edit) -> post-processing -> export,
+and, for training, population -> Cartesian product (volumetric deformation transfer) ->
+quadruplets -> network. The unit that flows is :class:`Layers` (skeleton wrap, skin).
+
+The front door (everything a user needs, imported lazily so ``import tailorme`` stays light)::
+
+    import tailorme
+    model = tailorme.TailorMe.load("female")
+    pipe = tailorme.Pipeline(model)
+    out = pipe.edit(skin, tailorme.EditRequest(changes={"waist": -0.05}))
+
+Subpackages are the system's stages, each importing only those below it
+(``mesh`` < ``core`` < ``population`` < ``learn`` < ``shape`` < ``app``; ``errors`` and
+``cache`` sit under all of them).
 """
 
-from .errors import InvalidInputError, MeshFormatError, TailorMeError, TemplateNotFoundError
-from .layers import Layers
-from .template import Template, load_template
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "Layers", "Template", "load_template", "TailorMeError", "InvalidInputError",
-    "MeshFormatError", "TemplateNotFoundError", "__version__",
-]
+_EXPORTS = {
+    "InvalidInputError": "tailorme.errors",
+    "MeshFormatError": "tailorme.errors",
+    "TailorMeError": "tailorme.errors",
+    "TemplateNotFoundError": "tailorme.errors",
+    "Sex": "tailorme.core.sex",
+    "Template": "tailorme.core.template",
+    "load_template": "tailorme.core.template",
+    "Layers": "tailorme.core.layers",
+    "measure": "tailorme.core.measure",
+    "MEASUREMENTS": "tailorme.core.measure",
+    "read_mesh": "tailorme.core.io",
+    "write_mesh": "tailorme.core.io",
+    "VolumetricTransfer": "tailorme.population.transfer",
+    "TailorMe": "tailorme.shape.model",
+    "FitConfig": "tailorme.shape.fit",
+    "EditRequest": "tailorme.shape.edit",
+    "EditConfig": "tailorme.shape.edit",
+    "PostConfig": "tailorme.shape.post",
+    "CollisionConfig": "tailorme.core.collision",
+    "Pipeline": "tailorme.shape.pipeline",
+    "export_body": "tailorme.shape.export",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'tailorme' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -1,0 +1,205 @@
+"""Evaluation of a trained model on a split (paper section 6.2).
+
+CLI: ``python -m tailorme.learn.evaluate CHECKPOINT --population DIR [--split test] [--json F]
+[--png F]`` prints the metrics as JSON.
+
+:func:`evaluate` reports, on the split's own subjects (X_ii, autoencoder reconstruction):
+
+* ``wrap_mae_mm``, ``skin_mae_mm``, ``mae_mm``: mean absolute error (Eq. 6, ``1/(3n) ||X -
+  X'||_1``) per sample in mm, mean over samples (``*_sd_mm``: sd over samples);
+* ``max_vertex_error_mm``: the largest per-vertex Euclidean error averaged over the samples
+  (paper Fig. 7: 13.9 mm female, 11.5 mm male), with a skin heatmap PNG (``png_path``);
+* ``bt_diag_mean``, ``bt_offdiag_rms``: the four quadruplet cross-correlation matrices (Eq. 4,
+  as in training) on quadruplets of the split, mean diagonal and RMS off-diagonal entry
+  (identity: 1 and 0), averaged over the four matrices (per matrix under ``bt``);
+* decoupling: ``decoupling_wrap_mm``, the mean Euclidean displacement of the decoded wrap when
+  only the soft-tissue latents z_soft move by +-2 SD (SD per latent over the encoded split),
+  and ``decoupling_skin_mm``, the mean displacement of the decoded skin outside E when only
+  z_skel moves by +-2 SD (all latents of the part at once, both signs averaged; measurements
+  unchanged). Small ``decoupling_wrap_mm`` means the tissue latents leave the skeleton alone.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import InvalidInputError
+from ..core.template import N_WRAP
+
+
+def _subjects(population, split: str):
+    subs = population.split(split)
+    if not subs:
+        raise InvalidInputError(f"the population has no {split!r} subjects")
+    return subs
+
+
+@torch.no_grad()
+def _bt_stats(model, population, template, split: str, n_quads: int, seed: int) -> dict:
+    from .data import SampleGenerator, epoch_quadruplets, population_hash, quadruplet_pairs
+    from .data import subject_arrays
+    from .latent import PAIRS, cross_correlation, split_quadruplets
+
+    subs = population.split(split)
+    if len(subs) < 2:
+        return {}
+    x, m = subject_arrays(subs, template)
+    gen = SampleGenerator(x, m, template, population_hash(subs, template))
+    quads = epoch_quadruplets(len(subs), n_quads, seed, 0)
+    xs, ms = gen.generate(*quadruplet_pairs(quads))
+    zs, zt = [], []
+    for s in range(0, len(xs), 8):
+        a, b = model.encode(torch.from_numpy(xs[s:s + 8]))
+        zs.append(a)
+        zt.append(b)
+    parts = {"skel": split_quadruplets(torch.cat(zs)), "soft": split_quadruplets(torch.cat(zt))}
+    out = {}
+    for name, (part, i, j) in PAIRS.items():
+        c = cross_correlation(parts[part][i].double(), parts[part][j].double())
+        d = torch.diagonal(c)
+        off = ((c ** 2).sum() - (d ** 2).sum()) / max(c.numel() - d.numel(), 1)
+        out[name] = {"diag_mean": float(d.mean()), "offdiag_rms": float(off.clamp_min(0).sqrt())}
+    return out
+
+
+@torch.no_grad()
+def _decoupling(model, x: torch.Tensor, m: torch.Tensor, template, k: float = 2.0) -> dict:
+    code = model.code(x, m)
+    s = model.layout.slices
+    sd = code.std(0, unbiased=len(code) > 1) if len(code) > 1 else torch.ones(code.shape[1])
+    base = model.decode(code)
+    outside = torch.from_numpy(np.flatnonzero(~template.excluded_mask))
+    res = {}
+    for part, region in (("z_soft", "wrap"), ("z_skel", "skin")):
+        disp = []
+        for sign in (1.0, -1.0):
+            c2 = code.clone()
+            c2[:, s[part]] += sign * k * sd[s[part]]
+            d = (model.decode(c2) - base).double().norm(dim=2) * 1000.0
+            disp.append(d[:, :N_WRAP].mean(1) if region == "wrap"
+                        else d[:, N_WRAP:][:, outside].mean(1))
+        res[region] = float(torch.stack(disp).mean())
+    return res
+
+
+@torch.no_grad()
+def reconstruction_errors(model, x: torch.Tensor, m: torch.Tensor, batch: int = 8) -> dict:
+    """Per-sample MAE (Eq. 6) in mm of wrap, skin and both, and per-vertex Euclidean error."""
+    from ..core.template import N_WRAP
+
+    net = getattr(model, "module", model)
+    was = net.training
+    net.eval()
+    out = {"mae": [], "wrap": [], "skin": [], "vertex": []}
+    dev = next(net.parameters()).device
+    for s in range(0, len(x), batch):
+        xb, mb = x[s:s + batch].to(dev), m[s:s + batch].to(dev)
+        recon, _, _ = net(xb, mb)
+        d = (recon - xb).double() * 1000.0
+        out["mae"].append(d.abs().mean((1, 2)).cpu())
+        out["wrap"].append(d[:, :N_WRAP].abs().mean((1, 2)).cpu())
+        out["skin"].append(d[:, N_WRAP:].abs().mean((1, 2)).cpu())
+        out["vertex"].append(d.norm(dim=2).cpu())
+    net.train(was)
+    return {k: torch.cat(v).numpy() for k, v in out.items()}
+
+
+def evaluate(checkpoint, population, split: str = "test", json_path=None, png_path=None,
+             template=None, n_quads: int = 16, seed: int = 0) -> dict:
+    """Metrics of ``checkpoint`` (a :class:`~tailorme.learn.checkpoint.Checkpoint` or a path) on
+    ``split`` of ``population``; optionally written as JSON and a skin-error heatmap PNG."""
+    from .checkpoint import Checkpoint, load_checkpoint
+    from .data import subject_arrays
+    from ..core.template import load_template
+
+    template = template or load_template()
+    if not isinstance(checkpoint, Checkpoint):
+        checkpoint = load_checkpoint(checkpoint, template)
+    model = checkpoint.model.cpu().eval()
+    subs = _subjects(population, split)
+    xa, ma = subject_arrays(subs, template)
+    x, m = torch.from_numpy(xa.astype(np.float32)), torch.from_numpy(ma.astype(np.float32))
+    err = reconstruction_errors(model, x, m)
+    vert = err["vertex"].mean(0)  # (37143,) mean Euclidean error per vertex, mm
+    bt = _bt_stats(model, population, template, split, n_quads, seed)
+    dec = _decoupling(model, x, m, template)
+
+    def sd(v):
+        return float(np.std(v, ddof=1)) if len(v) > 1 else 0.0
+
+    res = {
+        "sex": checkpoint.sex or population.sex, "split": split, "n_samples": len(subs),
+        "mae_mm": float(err["mae"].mean()), "mae_sd_mm": sd(err["mae"]),
+        "wrap_mae_mm": float(err["wrap"].mean()), "wrap_mae_sd_mm": sd(err["wrap"]),
+        "skin_mae_mm": float(err["skin"].mean()), "skin_mae_sd_mm": sd(err["skin"]),
+        "max_vertex_error_mm": float(vert.max()),
+        "max_skin_vertex_error_mm": float(vert[N_WRAP:].max()),
+        "max_wrap_vertex_error_mm": float(vert[:N_WRAP].max()),
+        "bt_diag_mean": float(np.mean([v["diag_mean"] for v in bt.values()])) if bt else None,
+        "bt_offdiag_rms": float(np.mean([v["offdiag_rms"] for v in bt.values()])) if bt else None,
+        "bt": bt, "n_quads": n_quads if bt else 0,
+        "decoupling_wrap_mm": dec["wrap"], "decoupling_skin_mm": dec["skin"],
+        "checkpoint": checkpoint.provenance.get("command"),
+    }
+    if png_path is not None:
+        skin_heatmap(png_path, template, vert[N_WRAP:],
+                     f"{res['sex']} {split}: mean skin error (max {vert[N_WRAP:].max():.1f} mm)")
+        res["png"] = str(png_path)
+    if json_path is not None:
+        from ..core.io import write_text_atomic
+
+        write_text_atomic(json_path, json.dumps(res, indent=1))
+    return res
+
+
+def skin_heatmap(path: str | os.PathLike, template, values_mm: np.ndarray, title: str) -> Path:
+    """PNG of per-vertex skin values (mm) on the mean skin (paper Fig. 7)."""
+    from ..core.render import MeshStyle, Panel, render_layers
+
+    hi = float(np.nanmax(values_mm)) if np.isfinite(values_mm).any() else 1.0
+    mesh = MeshStyle(template.mean_skin, template.skin_faces, scalars=values_mm, cmap="viridis",
+                     clim=(0.0, max(hi, 1e-6)), label="error [mm]")
+    return render_layers(path, [Panel(title, [mesh])], views=("front", "back"))
+
+
+def main(argv=None) -> int:
+    import argparse
+    import sys
+
+    from .checkpoint import load_checkpoint
+    from ..errors import TailorMeError
+    from ..population.subjects import load_folder
+    from ..core.template import load_template
+
+    p = argparse.ArgumentParser(prog="python -m tailorme.learn.evaluate",
+                                description="Metrics of a trained model on a population split")
+    p.add_argument("checkpoint")
+    p.add_argument("--population", help="population folder (default: the one recorded in the "
+                   "checkpoint's provenance)")
+    p.add_argument("--split", default="test", choices=("train", "val", "test"))
+    p.add_argument("--json", dest="json_path")
+    p.add_argument("--png", dest="png_path")
+    p.add_argument("--template")
+    a = p.parse_args(argv)
+    try:
+        template = load_template(a.template)
+        ck = load_checkpoint(a.checkpoint, template)
+        source = a.population or ck.provenance.get("population_source")
+        if not source:
+            raise TailorMeError(f"{a.checkpoint}: no population recorded; pass --population DIR")
+        pop, _ = load_folder(source, template, sex=ck.sex)
+        res = evaluate(ck, pop, a.split, a.json_path, a.png_path, template=template)
+    except TailorMeError as exc:
+        print(f"tailorme: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

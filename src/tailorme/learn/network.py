@@ -1,0 +1,343 @@
+"""The TailorMe autoencoder: SpiralNet++ (Gong et al. 2019) on the two-layer sample (section 4.1).
+
+A pure functional core (:func:`spiral_conv`, :func:`pool_down`, :func:`pool_up`: gathers plus a
+linear map / weighted sum, batched, float32, any device) under thin ``nn.Module`` s.
+
+Network (:class:`TailorMeNet`, the reference ``AE`` layout of SpiralNet++):
+
+* input (B, 37143, 3) metres, normalised per coordinate by the training mean / std (buffers
+  ``x_mean``, ``x_std``, set with :meth:`TailorMeNet.set_statistics`);
+* encoder: for level l = 0..3, SpiralConv (channels [32, 32, 32, 64]) -> ELU -> down-sample;
+  flatten; Linear(n_4 * 64 -> 96) split into z_skel (48) and z_soft (48);
+* code (103) = [z_skel, m_skel (3), z_soft, m_soft (4)] (:mod:`tailorme.learn.latent`), the seven
+  measurements (metres, :data:`tailorme.core.measure.MEASUREMENTS` order) z-scored by the buffers
+  ``m_mean``, ``m_std``;
+* decoder: Linear(103 -> n_4 * 64), for level l = 3..0 up-sample -> SpiralConv -> ELU
+  (channels 64, 32, 32, 32), final SpiralConv(32 -> 3) without activation, de-normalised to m.
+
+Weights: Xavier-uniform, zero biases (as the reference).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .latent import LatentLayout
+from ..core.measure import MEASUREMENTS
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of :class:`TailorMeNet` (JSON-serialisable)."""
+
+    channels: tuple[int, ...] = (32, 32, 32, 64)
+    n_skel: int = 48
+    n_soft: int = 48
+    n_skel_meas: int = 3
+    n_soft_meas: int = 4
+    spiral_length: int = 9
+    measurements: tuple[str, ...] = MEASUREMENTS
+
+    def __post_init__(self):
+        if len(self.measurements) != self.n_skel_meas + self.n_soft_meas:
+            raise ValueError("measurements must name n_skel_meas + n_soft_meas entries")
+
+    @property
+    def layout(self) -> LatentLayout:
+        return LatentLayout(self.n_skel, self.n_skel_meas, self.n_soft, self.n_soft_meas)
+
+    @property
+    def n_latent(self) -> int:
+        """Encoder output size (96)."""
+        return self.n_skel + self.n_soft
+
+    @property
+    def n_code(self) -> int:
+        """Decoder input size (103)."""
+        return self.layout.size
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "ModelConfig":
+        d = json.loads(text)
+        d["channels"], d["measurements"] = tuple(d["channels"]), tuple(d["measurements"])
+        return cls(**d)
+
+
+# --------------------------------------------------------------------------------------------
+# functional core
+
+
+def transpose_csr(index: torch.Tensor, n_in: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(crow, col)`` of the CSR matrix G^T (n_in, M) of the gather ``x[index]`` (M,)."""
+    index = index.reshape(-1)
+    crow = torch.zeros(n_in + 1, dtype=torch.long, device=index.device)
+    crow[1:] = torch.bincount(index, minlength=n_in).cumsum(0)
+    return crow, torch.argsort(index, stable=True)
+
+
+#: Largest batch whose gather backward uses the CSR product (measured: 4x faster at B = 1,
+#: slower at B = 16 on 2 cores).
+CSR_MAX_BATCH = 4
+
+
+class _Gather(torch.autograd.Function):
+    """``x.index_select(1, index)`` whose backward is a CSR product with G^T per batch row
+    (on CPU 4x faster than the scatter-add ``index_select`` backs up with)."""
+
+    @staticmethod
+    def forward(ctx, x, index, crow, col):
+        ctx.n_in, ctx.crow, ctx.col = x.shape[1], crow, col
+        return x.index_select(1, index)
+
+    @staticmethod
+    def backward(ctx, grad):
+        crow = ctx.crow
+        if len(crow) - 1 < ctx.n_in:  # trailing rows no index refers to
+            crow = torch.cat([crow, crow[-1:].expand(ctx.n_in + 1 - len(crow))])
+        with warnings.catch_warnings():  # "sparse CSR support is in beta"
+            warnings.simplefilter("ignore", UserWarning)
+            gt = torch.sparse_csr_tensor(crow, ctx.col,
+                                         torch.ones(len(ctx.col), dtype=grad.dtype,
+                                                    device=grad.device),
+                                         size=(ctx.n_in, grad.shape[1]), check_invariants=False)
+        return torch.stack([gt @ g.contiguous() for g in grad]), None, None, None
+
+
+def gather(x: torch.Tensor, index: torch.Tensor, transpose=None) -> torch.Tensor:
+    """(B, n_in, C) -> (B, M, C) rows ``index`` (M,); ``transpose`` = :func:`transpose_csr`
+    of ``index`` selects the CSR backward, used on CPU for batches of at most
+    :data:`CSR_MAX_BATCH` (fitting; at training batch sizes the scatter-add is as fast)."""
+    if (transpose is None or not x.requires_grad or x.device.type != "cpu"
+            or x.shape[0] > CSR_MAX_BATCH):
+        return x.index_select(1, index)
+    return _Gather.apply(x, index, *transpose)
+
+
+def spiral_conv(x: torch.Tensor, spiral: torch.Tensor, weight: torch.Tensor,
+                bias: torch.Tensor | None, transpose=None) -> torch.Tensor:
+    """(B, N, C) -> (B, N, C_out): gather the S spiral neighbours, concatenate, linear map.
+
+    ``spiral`` (N, S) int64; ``weight`` (C_out, S * C); neighbour-major order (entry s of the
+    spiral gives columns ``s*C .. s*C + C - 1``). When C_out < C the same map is evaluated as
+    "project, then gather and sum" (``y_v = sum_s W_s x_spiral[v,s]``), which moves C_out / C of
+    the memory (the final 32 -> 3 layer). ``transpose``: see :func:`gather`.
+    """
+    b, n_in, c = x.shape
+    n, s = spiral.shape
+    o = weight.shape[0]
+    if o < c:
+        w = weight.reshape(o, s, c).permute(2, 1, 0).reshape(c, s * o)
+        p = (x @ w).reshape(b, n_in * s, o)  # row u * s + k: W_k x_u
+        idx = spiral * s + torch.arange(s, device=spiral.device)
+        y = p.index_select(1, idx.reshape(-1)).reshape(b, n, s, o).sum(2)
+        return y if bias is None else y + bias
+    g = gather(x, spiral.reshape(-1), transpose).reshape(b, n, s * c)
+    return F.linear(g, weight, bias)
+
+
+def pool_down(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """(B, n_fine, C) -> (B, n_coarse, C): D x with D the one-hot selection ``index``."""
+    return x.index_select(1, index)
+
+
+def pool_up(x: torch.Tensor, index: torch.Tensor, weight: torch.Tensor,
+            transpose=None) -> torch.Tensor:
+    """(B, n_coarse, C) -> (B, n_fine, C): U x with rows ``index`` (n_fine, 3), ``weight``."""
+    b, _, c = x.shape
+    n, k = index.shape
+    g = gather(x, index.reshape(-1), transpose).reshape(b, n, k, c)
+    return (g * weight[None, :, :, None]).sum(2)
+
+
+# --------------------------------------------------------------------------------------------
+# modules
+
+
+class SpiralConv(nn.Module):
+    """SpiralNet++ convolution on a fixed spiral table (N, S)."""
+
+    def __init__(self, in_channels: int, out_channels: int, spiral):
+        super().__init__()
+        self.register_buffer("spiral", torch.as_tensor(np.asarray(spiral), dtype=torch.long),
+                             persistent=False)
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.linear = nn.Linear(in_channels * self.spiral.shape[1], out_channels)
+        nn.init.xavier_uniform_(self.linear.weight)
+        nn.init.zeros_(self.linear.bias)
+        crow, col = transpose_csr(self.spiral, int(self.spiral.max()) + 1)
+        self.register_buffer("t_crow", crow, persistent=False)
+        self.register_buffer("t_col", col, persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return spiral_conv(x, self.spiral, self.linear.weight, self.linear.bias,
+                           (self.t_crow, self.t_col))
+
+
+class Down(nn.Module):
+    def __init__(self, index):
+        super().__init__()
+        self.register_buffer("index", torch.as_tensor(np.asarray(index), dtype=torch.long),
+                             persistent=False)
+
+    def forward(self, x):
+        return pool_down(x, self.index)
+
+
+class Up(nn.Module):
+    def __init__(self, index, weight):
+        super().__init__()
+        self.register_buffer("index", torch.as_tensor(np.asarray(index), dtype=torch.long),
+                             persistent=False)
+        self.register_buffer("weight", torch.as_tensor(np.asarray(weight), dtype=torch.float32),
+                             persistent=False)
+        crow, col = transpose_csr(self.index, int(self.index.max()) + 1)
+        self.register_buffer("t_crow", crow, persistent=False)
+        self.register_buffer("t_col", col, persistent=False)
+
+    def forward(self, x):
+        return pool_up(x, self.index, self.weight, (self.t_crow, self.t_col))
+
+
+class TailorMeNet(nn.Module):
+    """The autoencoder on a :class:`tailorme.learn.hierarchy.Hierarchy` (levels = len(channels)).
+
+    Until :meth:`set_statistics` / :meth:`fit_statistics` is called the normalisation is the
+    hierarchy's reference positions with a 1 cm std, and measurements are not rescaled.
+    Spirals and pooling tables are non-persistent buffers (rebuilt from the hierarchy; the
+    state dict holds the weights and the four statistics buffers; ``hierarchy_key`` names the
+    hierarchy a checkpoint belongs to).
+    """
+
+    def __init__(self, hierarchy, config: ModelConfig | None = None):
+        super().__init__()
+        cfg = config or ModelConfig()
+        L = len(cfg.channels)
+        if hierarchy.n_levels != L:
+            raise ValueError(f"{len(cfg.channels)} channels need a hierarchy of that many levels, "
+                             f"got {hierarchy.n_levels}")
+        if hierarchy.spirals[0].shape[1] < cfg.spiral_length:
+            raise ValueError(f"hierarchy spirals are shorter than {cfg.spiral_length}")
+        self.config, self.layout = cfg, cfg.layout
+        self.hierarchy_key = hierarchy.key
+        self.n_vertices = hierarchy.n(0)
+        self.n_coarse = hierarchy.n(L)
+        spir = [s[:, :cfg.spiral_length] for s in hierarchy.spirals]
+        ch = cfg.channels
+        self.enc = nn.ModuleList(SpiralConv(3 if l == 0 else ch[l - 1], ch[l], spir[l])
+                                 for l in range(L))
+        self.down = nn.ModuleList(Down(d) for d in hierarchy.down)
+        self.enc_lin = nn.Linear(self.n_coarse * ch[-1], cfg.n_latent)
+        self.dec_lin = nn.Linear(cfg.n_code, self.n_coarse * ch[-1])
+        self.up = nn.ModuleList(Up(i, w) for i, w in zip(hierarchy.up_index, hierarchy.up_weight))
+        # decoder block at level l: channels[l + 1] (channels[-1] at the coarsest) -> channels[l]
+        self.dec = nn.ModuleList(SpiralConv(ch[l + 1] if l < L - 1 else ch[-1], ch[l], spir[l])
+                                 for l in range(L))
+        self.out = SpiralConv(ch[0], 3, spir[0])
+        for lin in (self.enc_lin, self.dec_lin):
+            nn.init.xavier_uniform_(lin.weight)
+            nn.init.zeros_(lin.bias)
+        n, m = self.n_vertices, len(cfg.measurements)
+        ref = torch.as_tensor(hierarchy.vertices[0], dtype=torch.float32)
+        self.register_buffer("x_mean", ref.clone())
+        self.register_buffer("x_std", torch.full((n, 3), 0.01))
+        self.register_buffer("m_mean", torch.zeros(m))
+        self.register_buffer("m_std", torch.ones(m))
+
+    # statistics ------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def set_statistics(self, x_mean, x_std, m_mean, m_std, min_std: float = 1e-4) -> None:
+        """Set the normalisation: (N, 3) coordinate mean / std (m), (7,) measurement mean / std.
+
+        Stds are floored at ``min_std`` (a coordinate that never varies stays finite).
+        """
+        for name, v, shape in (("x_mean", x_mean, (self.n_vertices, 3)),
+                               ("x_std", x_std, (self.n_vertices, 3)),
+                               ("m_mean", m_mean, self.m_mean.shape),
+                               ("m_std", m_std, self.m_std.shape)):
+            t = torch.as_tensor(np.asarray(v), dtype=torch.float32)
+            if tuple(t.shape) != tuple(shape):
+                raise ValueError(f"{name} must have shape {tuple(shape)}, got {tuple(t.shape)}")
+            if name.endswith("std"):
+                t = t.clamp_min(min_std)
+            getattr(self, name).copy_(t)
+
+    def fit_statistics(self, samples, measurements) -> None:
+        """Statistics from training data: samples (S, N, 3) m, measurements (S, 7) m."""
+        x = np.asarray(samples, dtype=np.float64)
+        m = np.asarray(measurements, dtype=np.float64)
+        self.set_statistics(x.mean(0), x.std(0), m.mean(0), m.std(0))
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.x_mean) / self.x_std
+
+    def denormalize(self, y: torch.Tensor) -> torch.Tensor:
+        return y * self.x_std + self.x_mean
+
+    def normalize_measurements(self, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, 7) metres -> (m_skel (B, 3), m_soft (B, 4)) z-scores."""
+        z = (m - self.m_mean) / self.m_std
+        return z[:, :self.config.n_skel_meas], z[:, self.config.n_skel_meas:]
+
+    # network ---------------------------------------------------------------------------------
+
+    def _check(self, x: torch.Tensor) -> None:
+        if x.ndim != 3 or x.shape[1:] != (self.n_vertices, 3):
+            raise ValueError(f"input must be (B, {self.n_vertices}, 3), got {tuple(x.shape)}")
+
+    def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, N, 3) metres -> (z_skel (B, 48), z_soft (B, 48))."""
+        self._check(x)
+        h = self.normalize(x)
+        for conv, down in zip(self.enc, self.down):
+            h = down(F.elu(conv(h)))
+        z = self.enc_lin(h.reshape(h.shape[0], -1))
+        return z[:, :self.config.n_skel], z[:, self.config.n_skel:]
+
+    def code(self, x: torch.Tensor, measurements: torch.Tensor) -> torch.Tensor:
+        """(B, 103) latent code of inputs ``x`` with their measurements (B, 7) in metres."""
+        z_skel, z_soft = self.encode(x)
+        m_skel, m_soft = self.normalize_measurements(measurements)
+        return self.layout.build(z_skel, m_skel, z_soft, m_soft)
+
+    def decode(self, code: torch.Tensor) -> torch.Tensor:
+        """(B, 103) -> (B, N, 3) metres."""
+        if code.ndim != 2 or code.shape[1] != self.config.n_code:
+            raise ValueError(f"code must be (B, {self.config.n_code}), got {tuple(code.shape)}")
+        h = self.dec_lin(code).reshape(code.shape[0], self.n_coarse, -1)
+        for l in range(len(self.dec) - 1, -1, -1):
+            h = F.elu(self.dec[l](self.up[l](h)))
+        return self.denormalize(self.out(h))
+
+    def forward(self, x: torch.Tensor, measurements: torch.Tensor):
+        """``(recon (B, N, 3) m, z_skel, z_soft)``; measurements (B, 7) metres."""
+        z_skel, z_soft = self.encode(x)
+        m_skel, m_soft = self.normalize_measurements(measurements)
+        recon = self.decode(self.layout.build(z_skel, m_skel, z_soft, m_soft))
+        return recon, z_skel, z_soft
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def param_count_formula(n_coarse: int, cfg: ModelConfig | None = None) -> int:
+    """Trainable parameters of :class:`TailorMeNet` for a coarsest level of ``n_coarse``."""
+    cfg = cfg or ModelConfig()
+    ch, s, L = cfg.channels, cfg.spiral_length, len(cfg.channels)
+    conv = lambda i, o: s * i * o + o  # noqa: E731
+    enc = sum(conv(3 if l == 0 else ch[l - 1], ch[l]) for l in range(L))
+    dec = sum(conv(ch[l + 1] if l < L - 1 else ch[-1], ch[l]) for l in range(L)) + conv(ch[0], 3)
+    dense = n_coarse * ch[-1] * cfg.n_latent + cfg.n_latent \
+        + cfg.n_code * n_coarse * ch[-1] + n_coarse * ch[-1]
+    return enc + dec + dense

@@ -1,0 +1,129 @@
+"""Triharmonic radial-basis-function space warps (Botsch & Kobbelt 2005), factorised once.
+
+A warp interpolates displacements d_i given at centres c_i:
+
+    f(x) = sum_i a_i |x - c_i|^3 + b_0 + B x,      f(c_i) = d_i,  sum_i a_i = 0, sum_i a_i c_i = 0.
+
+The (n + 4)^2 system [[Phi, P], [P^T, 0]] depends only on the centres (the template), so
+:class:`TriharmonicWarp` LU-factorises it once; each new set of displacements costs one
+back-substitution, and warping a fixed point set (the mean wrap, the bones) is one matrix
+product with a precomputed kernel matrix (paper section 5.3).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+import scipy.linalg as sla
+
+from . import kernels  # noqa: F401  (selects numba's threading layer before first use)
+
+
+def farthest_point_sampling(points: np.ndarray, k: int, start: int = 0,
+                            candidates: np.ndarray | None = None) -> np.ndarray:
+    """(k,) indices of ``k`` points chosen greedily farthest from those already chosen.
+
+    Parameters
+    ----------
+    points : (n, 3)
+    k : number of samples
+    start : first index (deterministic)
+    candidates : optional (m,) indices to sample from (default: all)
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    cand = np.arange(len(pts)) if candidates is None else np.asarray(candidates)
+    if k > len(cand):
+        raise ValueError(f"cannot sample {k} of {len(cand)} points")
+    sub = pts[cand]
+    first = int(np.flatnonzero(cand == start)[0]) if start in cand else 0
+    chosen = np.empty(k, dtype=np.int64)
+    chosen[0] = first
+    dist = np.linalg.norm(sub - sub[first], axis=1)
+    for n in range(1, k):
+        i = int(np.argmax(dist))
+        chosen[n] = i
+        dist = np.minimum(dist, np.linalg.norm(sub - sub[i], axis=1))
+    return cand[chosen]
+
+
+@nb.njit(parallel=True, cache=True, fastmath=True)
+def _evaluate(x, c, w, out):  # pragma: no cover - compiled
+    """out[p] = sum_i w_i |x_p - c_i|^3 + w_n + w_{n+1:} x_p, one point per thread."""
+    n = c.shape[0]
+    for p in nb.prange(x.shape[0]):
+        a0 = w[n, 0] + w[n + 1, 0] * x[p, 0] + w[n + 2, 0] * x[p, 1] + w[n + 3, 0] * x[p, 2]
+        a1 = w[n, 1] + w[n + 1, 1] * x[p, 0] + w[n + 2, 1] * x[p, 1] + w[n + 3, 1] * x[p, 2]
+        a2 = w[n, 2] + w[n + 1, 2] * x[p, 0] + w[n + 2, 2] * x[p, 1] + w[n + 3, 2] * x[p, 2]
+        for i in range(n):
+            dx, dy, dz = x[p, 0] - c[i, 0], x[p, 1] - c[i, 1], x[p, 2] - c[i, 2]
+            r2 = dx * dx + dy * dy + dz * dz
+            k = r2 * np.sqrt(r2)
+            a0 += k * w[i, 0]
+            a1 += k * w[i, 1]
+            a2 += k * w[i, 2]
+        out[p, 0], out[p, 1], out[p, 2] = a0, a1, a2
+
+
+def _kernel(x: np.ndarray, c: np.ndarray) -> np.ndarray:
+    d2 = (x * x).sum(1)[:, None] + (c * c).sum(1)[None, :] - 2.0 * x @ c.T
+    r = np.sqrt(np.maximum(d2, 0.0))
+    return r * r * r
+
+
+class TriharmonicWarp:
+    """phi(r) = r^3 warp with a linear polynomial, prefactored on fixed centres.
+
+    Parameters
+    ----------
+    centres : (n, 3) rest positions of the centres (metres)
+    """
+
+    def __init__(self, centres: np.ndarray):
+        c = np.asarray(centres, dtype=np.float64)
+        n = len(c)
+        self.centres = c
+        a = np.zeros((n + 4, n + 4))
+        a[:n, :n] = _kernel(c, c)
+        p = np.concatenate([np.ones((n, 1)), c], axis=1)
+        a[:n, n:] = p
+        a[n:, :n] = p.T
+        self._lu = sla.lu_factor(a, check_finite=False)
+
+    def coefficients(self, displacements: np.ndarray) -> np.ndarray:
+        """(n + 4, 3) or (B, n + 4, 3) weights for (n, 3) or (B, n, 3) centre displacements."""
+        d = np.asarray(displacements, dtype=np.float64)
+        n = len(self.centres)
+        batch = d.ndim == 3
+        d = d[None] if not batch else d
+        rhs = np.zeros((n + 4, 3 * len(d)))
+        rhs[:n] = d.transpose(1, 0, 2).reshape(n, -1)
+        w = sla.lu_solve(self._lu, rhs, check_finite=False)
+        w = w.reshape(n + 4, len(d), 3).transpose(1, 0, 2)
+        return w if batch else w[0]
+
+    def basis(self, points: np.ndarray) -> np.ndarray:
+        """(m, n + 4) evaluation matrix at fixed points: ``f(points) = basis @ coefficients``."""
+        x = np.asarray(points, dtype=np.float64)
+        return np.concatenate([_kernel(x, self.centres), np.ones((len(x), 1)), x], axis=1)
+
+    def displacement(self, points: np.ndarray, displacements: np.ndarray,
+                     basis: np.ndarray | None = None, chunk: int = 8192) -> np.ndarray:
+        """Warp displacement at ``points`` (m, 3) for centre ``displacements`` (n, 3) or
+        (B, n, 3); returns (m, 3) or (B, m, 3). Pass a precomputed ``basis`` to reuse it."""
+        w = self.coefficients(displacements)
+        if basis is not None:
+            return basis @ w
+        x = np.ascontiguousarray(points, dtype=np.float64)
+        if w.ndim == 2:  # one set: compiled kernel, no (m, n) temporaries
+            out = np.empty((len(x), 3))
+            _evaluate(x, self.centres, np.ascontiguousarray(w), out)
+            return out
+        out = np.empty(w.shape[:-2] + (len(x), 3))
+        for s in range(0, len(x), chunk):
+            out[..., s:s + chunk, :] = self.basis(x[s:s + chunk]) @ w
+        return out
+
+    def __call__(self, points: np.ndarray, displacements: np.ndarray,
+                 basis: np.ndarray | None = None) -> np.ndarray:
+        """Warped points ``points + f(points)``."""
+        return np.asarray(points) + self.displacement(points, displacements, basis)

@@ -1,0 +1,202 @@
+"""Fitting the latent code to a skin and inferring its skeleton wrap (paper section 6.4).
+
+:class:`Fitter` (built once per model, applied to any number of skins, batched) minimises the L1
+skin error ``mean |g_skin(z) - X|`` of the decoded sample over the 103-entry code z:
+
+* ``method="paper"``: the paper's procedure as the reference viewer runs it (reference-viewer.md
+  3.5): z0 = 0, Adam lr 0.075, betas (0.5, 0.5), coupled weight decay 7.5e-5, at most 100
+  steps, stop before a step that would follow a relative degradation > 10 %, stop after a step
+  whose relative improvement is < 0.15 %; the returned code is one step past the last
+  evaluated one (as the viewer returns it). Batched rows stop independently.
+* ``method="fast"`` (ours): an amortised start by the trained encoder followed by a few
+  refinement steps. The encoder needs both layers: the wrap is first guessed as the skin minus
+  the mean soft-tissue offsets (rotated with the local surface normal), the skin girths are
+  measured on the scan itself and the lengths on the guessed wrap; the decoded wrap replaces
+  the guess for the next encoder pass (3 passes); then ``refine_steps`` (10) Adam steps with
+  the viewer's settings and the best evaluated code is kept. On 4 test subjects of the open
+  population this gave a skin / wrap MAE of 4.3 / 3.6 mm against 5.0 / 4.5 mm for the paper's
+  procedure (early model; see ``bench/fit_edit.py`` for the shipped one).
+
+The result (:class:`FitResult`) holds the code, the decoded layers g(z) (the inferred skeleton
+wrap is ``layers[b].wrap``), the skin MAE (Eq. 6, mm), the step count and the time.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..errors import InvalidInputError
+from ..mesh.geometry import vertex_normals
+from ..core.layers import Layers, check_points
+from ..core.template import N_SKIN, N_WRAP
+
+METHODS = ("fast", "paper")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Settings of :class:`Fitter`; the Adam values are the reference viewer's (section 3.5)."""
+
+    method: str = "fast"
+    lr: float = 0.075
+    betas: tuple[float, float] = (0.5, 0.5)
+    weight_decay: float = 7.5e-5
+    max_steps: int = 100
+    stop_degrade: float = 0.10
+    stop_improve: float = 0.0015
+    encoder_passes: int = 3
+    refine_steps: int = 10
+    refine_lr: float = 0.075
+    refine_betas: tuple[float, float] = (0.5, 0.5)
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise InvalidInputError(f"unknown fit method {self.method!r} (use "
+                                    f"{' or '.join(METHODS)})")
+
+
+@dataclass(frozen=True, eq=False)
+class FitResult:
+    """Fit of B skins: ``code`` (B, 103), ``layers`` g(code), ``target`` (B, 23752, 3) m."""
+
+    code: np.ndarray
+    layers: list[Layers]
+    target: np.ndarray
+    skin_mae_mm: np.ndarray   # (B,) Eq. 6 on the skin
+    steps: np.ndarray         # (B,) optimiser steps taken
+    seconds: float
+    method: str
+    history: list = field(default_factory=list)  # mean loss (mm) per step
+
+    def __len__(self) -> int:
+        return len(self.code)
+
+
+def skin_mae_mm(decoded_skin: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(B,) mean absolute coordinate error (Eq. 6) in mm between (B, 23752, 3) skins."""
+    return 1000.0 * np.abs(np.asarray(decoded_skin) - np.asarray(target)).mean(axis=(1, 2))
+
+
+def _targets(skins) -> np.ndarray:
+    arr = np.asarray(skins, dtype=np.float64)
+    if arr.ndim == 2:
+        arr = arr[None]
+    if arr.ndim != 3:
+        raise InvalidInputError(f"skins must be (B, {N_SKIN}, 3), got {arr.shape}")
+    for b in range(len(arr)):
+        check_points("skin" if len(arr) == 1 else f"skin {b}", arr[b], N_SKIN)
+    return arr
+
+
+class Fitter:
+    """Fits codes of a :class:`~tailorme.shape.model.TailorMe` model to skins (batched)."""
+
+    def __init__(self, model, config: FitConfig | None = None):
+        self.model, self.config = model, config or FitConfig()
+        t = model.template
+        self.template = t
+        # mean soft-tissue offsets skin -> wrap at the wrap's vertices (cut numbering)
+        self._cut = t.cut_to_full
+        self._offset = t.mean_skin[self._cut] - t.mean_wrap
+        self._mean_normals = vertex_normals(t.mean_skin, t.skin_faces)[self._cut]
+
+    # wrap guess ----------------------------------------------------------------------------
+    def guess_wrap(self, skin: np.ndarray) -> np.ndarray:
+        """(13391, 3) wrap guess: skin minus the mean offsets, each rotated by the rotation
+        taking the mean skin's normal to this skin's normal (Rodrigues)."""
+        n0 = self._mean_normals
+        n1 = vertex_normals(skin, self.template.skin_faces)[self._cut]
+        axis = np.cross(n0, n1)
+        s = np.linalg.norm(axis, axis=1, keepdims=True)
+        c = np.sum(n0 * n1, axis=1, keepdims=True)
+        k = np.divide(axis, s, out=np.zeros_like(axis), where=s > 1e-12)
+        d = self._offset
+        rot = (d * c + np.cross(k, d) * s + k * np.sum(k * d, axis=1, keepdims=True) * (1 - c))
+        return skin[self._cut] - rot
+
+    # fitting -------------------------------------------------------------------------------
+    def __call__(self, skins, progress=None) -> FitResult:
+        """Fit (B, 23752, 3) (or one (23752, 3)) skins in metres."""
+        target = _targets(skins)
+        t0 = time.perf_counter()
+        if self.config.method == "paper":
+            z0 = np.zeros((len(target), self.model.n_code))
+            code, steps, hist = self._adam(z0, target, self.config.lr, self.config.betas,
+                                           self.config.max_steps, viewer=True, progress=progress)
+        else:
+            z0 = self.amortised_start(target)
+            code, steps, hist = self._adam(z0, target, self.config.refine_lr, self.config.refine_betas,
+                                           self.config.refine_steps, viewer=False,
+                                           progress=progress)
+        x = self.model.decode(code).double().cpu().numpy()
+        layers = [Layers.from_sample(s) for s in x]
+        return FitResult(code, layers, target, skin_mae_mm(x[:, N_WRAP:], target), steps,
+                         time.perf_counter() - t0, self.config.method, hist)
+
+    def amortised_start(self, target: np.ndarray) -> np.ndarray:
+        """(B, 103) encoder codes of the skins (with guessed, then decoded, wraps)."""
+        from ..core.measure import measure_batch
+
+        t, names = self.template, self.model.measurements
+        girths = measure_batch(skins=target, template=t)  # exact: measured on the scans
+        wraps = np.stack([self.guess_wrap(s) for s in target])
+        for _ in range(max(1, self.config.encoder_passes)):
+            m = {**measure_batch(wraps=wraps, template=t), **girths}
+            meas = np.stack([np.asarray(m[k], dtype=np.float64) for k in names], axis=1)
+            code = self.model.encode(np.concatenate([wraps, target], axis=1), meas)
+            wraps = self.model.decode(code).double().cpu().numpy()[:, :N_WRAP]
+        return code
+
+    def _adam(self, z0, target, lr, betas, max_steps, viewer: bool, progress=None):
+        cfg, dev = self.config, self.model.device
+        z = torch.tensor(z0, dtype=torch.float32, device=dev, requires_grad=True)
+        tgt = torch.as_tensor(target, dtype=torch.float32, device=dev)
+        opt = torch.optim.Adam([z], lr=lr, betas=betas, weight_decay=cfg.weight_decay)
+        B = len(z0)
+        best = np.full(B, 1e11)
+        active = np.ones(B, dtype=bool)
+        steps = np.zeros(B, dtype=np.int64)
+        final = z.detach().clone()
+        best_code, best_loss = z.detach().clone(), np.full(B, np.inf)
+        hist = []
+        def take(dst, mask):  # rows ``mask`` of dst <- current z
+            rows = torch.as_tensor(mask, device=dev)
+            dst[rows] = z.detach()[rows]
+
+        for it in range(max_steps + (0 if viewer else 1)):
+            x = self.model.decode(z, grad=True)
+            per = (x[:, N_WRAP:] - tgt).abs().mean(dim=(1, 2))
+            loss = per.detach().double().cpu().numpy()
+            hist.append(float(1000 * loss.mean()))
+            if progress is not None:
+                progress(it, max_steps, hist[-1])
+            take(best_code, loss < best_loss)
+            best_loss = np.minimum(best_loss, loss)
+            if not viewer and it == max_steps:
+                break
+            imp, deg = np.maximum(best - loss, 0.0), np.maximum(loss - best, 0.0)
+            best = np.minimum(best, loss)
+            if viewer:  # stop before stepping on a relative degradation
+                stop_now = active & (deg / best > cfg.stop_degrade)
+                take(final, stop_now)
+                active &= ~stop_now
+                if not active.any():
+                    break
+            opt.zero_grad(set_to_none=True)
+            per.sum().backward()  # rows are independent: the sum's gradient is per row
+            opt.step()
+            steps += active
+            if viewer:  # stop after a step that improved by too little
+                stop_after = active & (np.abs(imp / best) < cfg.stop_improve) & (imp > 0)
+                take(final, stop_after)
+                active &= ~stop_after
+                if not active.any():
+                    break
+        if viewer:
+            take(final, active)
+            return final.double().cpu().numpy(), steps, hist
+        return best_code.double().cpu().numpy(), steps, hist
