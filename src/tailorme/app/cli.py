@@ -14,6 +14,8 @@ from typing import Optional
 import typer
 
 from ..errors import TailorMeError
+from . import cli_learn
+from .options import COLL, DEVICE, FORMAT, JSON, METHOD, MODEL, SEX, check_format
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="TailorMe: anatomically constrained volumetric human shape model.")
@@ -34,10 +36,10 @@ def demo(out: Path = typer.Option(Path("tailorme-demo"), "-o", "--out", help="ou
 
     template = load_template()
     if transfer:
-        _check_format(fmt)
+        check_format(fmt)
         run_transfer_demo(template, out, fmt=fmt, log=typer.echo)
         return
-    _check_format(fmt, glb=True)
+    check_format(fmt, glb=True)
     if sex not in ("male", "female"):
         raise TailorMeError(f"unknown sex {sex!r} (use male or female)")
     if method not in ("fast", "paper"):
@@ -65,85 +67,6 @@ def measure_cmd(skin: Path = typer.Argument(..., help="skin mesh in template top
     typer.echo(format_table(values))
     if json_path is not None:
         write_text_atomic(json_path, json.dumps({"unit": "m", "measurements": values}, indent=2))
-
-
-population_app = typer.Typer(no_args_is_help=True, help="Build and inspect populations.")
-app.add_typer(population_app, name="population")
-
-
-@population_app.command("build")
-def population_build(
-        sex: str = typer.Option(..., "--sex", help="male or female"),
-        n: int = typer.Option(200, "--n", help="number of subjects"),
-        seed: int = typer.Option(0, "--seed", help="random seed (the build is deterministic)"),
-        out: Path = typer.Option(..., "--out", help="output folder"),
-        fmt: str = typer.Option("ply", "--format", help="mesh format: ply, obj or off")):
-    """Generate an open population of skeleton/skin pairs from the Anny body model."""
-    from ..population.anny import PopulationConfig, build_population
-    from ..population.subjects import describe, population_values, summary_figure
-    from ..core.template import load_template
-
-    _check_format(fmt)
-    if sex not in ("male", "female"):
-        raise TailorMeError(f"unknown sex {sex!r} (use male or female)")
-    if n < 1:
-        raise TailorMeError(f"--n must be at least 1, got {n}")
-    template = load_template()
-    config = PopulationConfig(sex=sex, n=n, seed=seed)
-    with typer.progressbar(length=n, label=f"building {n} {sex} subjects",
-                           file=sys.stderr) as bar:
-        last = [0]
-
-        def progress(done, total):
-            bar.update(done - last[0])
-            last[0] = done
-
-        pop = build_population(template, config, progress)
-    pop.save(out, template, fmt=fmt)
-    values = population_values(pop, template)  # measured once for the figure and the table
-    summary_figure(pop, template, out / "population.png", values)
-    _print_stats(describe(pop, template, values))
-    typer.echo(f"wrote {len(pop)} subjects to {out}")
-
-
-@population_app.command("stats")
-def population_stats(folder: Path = typer.Argument(..., help="population folder"),
-                     sex: Optional[str] = typer.Option(None, "--sex", help="if no population.json"),
-                     json_path: Optional[Path] = typer.Option(None, "--json")):
-    """Print the distributions of stature, BMI and the seven measurements of a population."""
-    from ..core.io import write_text_atomic
-    from ..population.subjects import describe, load_folder
-    from ..core.template import load_template
-
-    template = load_template()
-    pop, report = load_folder(folder, template, sex=sex)
-    for name, why in report.rejected.items():
-        typer.echo(f"rejected {name}: {why}", err=True)
-    if not len(pop):
-        raise TailorMeError(f"{folder}: no valid subject")
-    stats = describe(pop, template)
-    _print_stats(stats)
-    if json_path is not None:
-        write_text_atomic(json_path, json.dumps(stats, indent=2))
-
-
-_FORWARD = {"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []}
-
-
-@app.command("train", context_settings=_FORWARD, add_help_option=False)
-def train_cmd(ctx: typer.Context):
-    """Train a TailorMe model (options: python -m tailorme.learn.train --help)."""
-    from ..learn.train import main as train_main
-
-    raise typer.Exit(train_main(list(ctx.args)))
-
-
-@app.command("evaluate", context_settings=_FORWARD, add_help_option=False)
-def evaluate_cmd(ctx: typer.Context):
-    """Evaluate a checkpoint: CKPT [--split test] [--json PATH] [--png PATH] [--population DIR]."""
-    from ..learn.evaluate import main as evaluate_main
-
-    raise typer.Exit(evaluate_main(list(ctx.args)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -191,15 +114,6 @@ def _finish(summary: dict, files: list[Path], json_path: Optional[Path], t0: flo
     typer.echo(f"wrote {len(files)} files in {summary['wall_seconds']:.1f} s")
 
 
-_SEX = typer.Option("female", "--sex", help="male or female (which shipped model)")
-_MODEL = typer.Option(None, "--model", help="checkpoint instead of the shipped model")
-_DEVICE = typer.Option("cpu", "--device", help="cpu or cuda")
-_FORMAT = typer.Option("obj", "--format", help="mesh format: obj, ply, off or glb")
-_JSON = typer.Option(None, "--json", help="write a machine-readable summary here")
-_METHOD = typer.Option("fast", "--method", help="fast (encoder start + refinement) or paper")
-_COLL = typer.Option("paper", "--collisions", help="collision resolve: paper or viewer")
-
-
 def _load_scan(skin: Path):
     from ..core.meshio import load_skin
     from ..core.template import load_template
@@ -210,16 +124,16 @@ def _load_scan(skin: Path):
 @app.command("fit")
 def fit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology (metres)"),
             out: Path = typer.Option(..., "-o", "--out", help="output folder"),
-            sex: str = _SEX, model: Optional[Path] = _MODEL, device: str = _DEVICE,
-            fmt: str = _FORMAT, json_path: Optional[Path] = _JSON, method: str = _METHOD,
-            collisions: str = _COLL):
+            sex: str = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
+            fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
+            collisions: str = COLL):
     """Fit the model to a skin: its skeleton wrap, bones and measurements."""
     import time as _time
 
     from ..core.measure import format_table
 
     t0 = _time.perf_counter()
-    _check_format(fmt, glb=True)
+    check_format(fmt, glb=True)
     scan = _load_scan(skin)
     pipe = _pipeline(sex, model, device, method, collisions)
     typer.echo(f"fitting {skin.name} ({method}) ...", err=True)
@@ -247,9 +161,9 @@ def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolo
              hip: Optional[float] = typer.Option(None, "--hip", help=_MEAS_HELP),
              target: list[str] = typer.Option([], "--target", help="NAME=METRES absolute value"),
              latent: list[str] = typer.Option([], "--latent", help="INDEX=VALUE free latent"),
-             sex: str = _SEX, model: Optional[Path] = _MODEL, device: str = _DEVICE,
-             fmt: str = _FORMAT, json_path: Optional[Path] = _JSON, method: str = _METHOD,
-             collisions: str = _COLL):
+             sex: str = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
+             fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
+             collisions: str = COLL):
     """Fit a skin, change measurements locally (delta manipulation), post-process, export."""
     import time as _time
 
@@ -257,7 +171,7 @@ def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolo
     from ..core.measure import format_table
 
     t0 = _time.perf_counter()
-    _check_format(fmt, glb=True)
+    check_format(fmt, glb=True)
     changes = {k: v for k, v in (("torso_length", torso_length), ("arm_length", arm_length),
                                  ("leg_length", leg_length), ("chest", chest), ("waist", waist),
                                  ("abdomen", abdomen), ("hip", hip)) if v is not None}
@@ -300,14 +214,14 @@ def sample_cmd(out: Path = typer.Option(..., "-o", "--out", help="output folder"
                n: int = typer.Option(1, "--n", help="number of people"),
                seed: int = typer.Option(0, "--seed"),
                scale: float = typer.Option(1.0, "--scale", help="spread (1 = population SD)"),
-               sex: str = _SEX, model: Optional[Path] = _MODEL, device: str = _DEVICE,
-               fmt: str = _FORMAT, json_path: Optional[Path] = _JSON, collisions: str = _COLL,
+               sex: str = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
+               fmt: str = FORMAT, json_path: Optional[Path] = JSON, collisions: str = COLL,
                bones: bool = typer.Option(True, "--bones/--no-bones")):
     """Draw new people from the model's latent distribution (post-processed layers)."""
     import time as _time
 
     t0 = _time.perf_counter()
-    _check_format(fmt, glb=True)
+    check_format(fmt, glb=True)
     if n < 1:
         raise TailorMeError(f"--n must be at least 1, got {n}")
     pipe = _pipeline(sex, model, device, "fast", collisions, bones=bones)
@@ -324,21 +238,7 @@ def sample_cmd(out: Path = typer.Option(..., "-o", "--out", help="output folder"
             files, json_path, t0)
 
 
-def _print_stats(stats: dict) -> None:
-    typer.echo(f"{stats['sex']}: {stats['n']} subjects, splits " +
-               ", ".join(f"{k} {v}" for k, v in stats["splits"].items()))
-    typer.echo(f"{'quantity':<16}{'mean':>10}{'sd':>10}{'min':>10}{'max':>10}")
-    units = {"bmi": ("", 1.0, 1), "mass": ("kg", 1.0, 1), "waist_to_height": ("", 1.0, 3)}
-    for name, st in stats["all"].items():
-        unit, scale, digits = units.get(name, ("mm", 1000.0, 1))
-        cells = "".join(f"{st[k] * scale:>10.{digits}f}" for k in ("mean", "sd", "min", "max"))
-        typer.echo(f"{name:<16}{cells}  {unit}")
-
-
-def _check_format(fmt: str, glb: bool = False) -> None:
-    known = ("obj", "ply", "off", "glb") if glb else ("obj", "ply", "off")
-    if fmt not in known:
-        raise TailorMeError(f"unknown mesh format {fmt!r} (use {', '.join(known)})")
+cli_learn.register(app)
 
 
 def main(argv: list[str] | None = None) -> int:
