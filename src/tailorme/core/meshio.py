@@ -1,17 +1,21 @@
 """Loading user meshes in template topology, with the checks a user needs to hear about.
 
 Every failure is one line naming the file and the problem: wrong vertex count, a triangulation
-that is not the template's, NaNs, or units that look like millimetres.
+that is not the template's, NaNs, units that look like centimetres or millimetres, and (for
+:func:`load_scan`) a vertex order, orientation or stature the model cannot fit
+(:mod:`tailorme.core.align`).
 """
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InvalidInputError, MeshFormatError
+from .align import align_skin, units_problem
 from .io import read_mesh
 from .template import N_SKIN, N_WRAP, Template
 
@@ -29,20 +33,9 @@ def _same_faces(a: np.ndarray, b: np.ndarray) -> bool:
 
 def check_units(name: str, vertices: np.ndarray) -> None:
     """Raise if the vertical extent of ``vertices`` is not a plausible stature in metres."""
-    height = float(np.ptp(vertices[:, 1]))
-    lo, hi = HEIGHT_RANGE_M
-    if height > 100 * lo:
-        raise InvalidInputError(
-            f"{name}: body is {height:.0f} units tall, which looks like millimetres; "
-            f"tailorme works in metres (divide the coordinates by 1000)")
-    if height > hi * 10:
-        raise InvalidInputError(
-            f"{name}: body is {height:.1f} units tall, which looks like centimetres; "
-            f"tailorme works in metres")
-    if not lo <= height <= hi:
-        raise InvalidInputError(
-            f"{name}: body is {height:.3f} m tall, outside the plausible range {lo}-{hi} m "
-            f"(wrong units or not a whole body in the template's +y-up frame?)")
+    problem = units_problem(float(np.ptp(vertices[:, 1])), *HEIGHT_RANGE_M)
+    if problem is not None:
+        raise InvalidInputError(f"{name}: {problem}")
 
 
 def _load(path: str | os.PathLike, what: str) -> tuple[Path, np.ndarray, np.ndarray]:
@@ -58,8 +51,7 @@ def _load(path: str | os.PathLike, what: str) -> tuple[Path, np.ndarray, np.ndar
     return path, v, mesh.faces
 
 
-def load_skin(path: str | os.PathLike, template: Template, check_faces: bool = True) -> np.ndarray:
-    """(23752, 3) skin from an OFF/OBJ/PLY file in template topology, metres."""
+def _skin_vertices(path, template: Template, check_faces: bool) -> tuple[Path, np.ndarray]:
     path, v, f = _load(path, "skin")
     if len(v) != N_SKIN:
         raise InvalidInputError(
@@ -67,9 +59,41 @@ def load_skin(path: str | os.PathLike, template: Template, check_faces: bool = T
             f"(register the scan to the template first)")
     if check_faces and len(f) and not _same_faces(f, template.skin_faces):
         raise InvalidInputError(f"{path}: skin has {N_SKIN} vertices but not the template's "
-                                f"triangulation")
+                                f"triangulation (register the scan to the template first)")
+    return path, v
+
+
+def load_skin(path: str | os.PathLike, template: Template, check_faces: bool = True) -> np.ndarray:
+    """(23752, 3) skin from an OFF/OBJ/PLY file in template topology, metres, as stored."""
+    path, v = _skin_vertices(path, template, check_faces)
     check_units(str(path), v)
     return v
+
+
+@dataclass(frozen=True)
+class Scan:
+    """A user's skin, checked and aligned: ``skin`` (23752, 3) metres in the model frame;
+    ``report`` (JSON-ready): ``path``, the alignment report of
+    :func:`tailorme.core.align.align_skin` (units, 4x4 ``transform`` scan -> model, ``yaw_deg``,
+    ``translation_m``, ``procrustes_residual_mm``, ``warnings``, ...)."""
+
+    skin: np.ndarray
+    report: dict
+
+
+def load_scan(path: str | os.PathLike, template: Template, *, align: bool = True,
+              check_faces: bool = True) -> Scan:
+    """Read a skin in template topology, check it and align it to the model frame.
+
+    Every problem (unreadable file, vertex count, triangulation, NaNs, vertex order, units,
+    stature, mirrored / upside-down / lying body) is one :class:`InvalidInputError` or
+    :class:`MeshFormatError` line naming the file; nothing heavier than the template is loaded,
+    so a bad file is refused in well under a second. A body turned about +y or moved is aligned
+    (``align=False`` keeps it where it is, the checks still run).
+    """
+    path, v = _skin_vertices(path, template, check_faces)
+    aligned, report = align_skin(v, template, name=str(path), align=align)
+    return Scan(aligned, {"path": path.name, **report})
 
 
 def load_wrap(path: str | os.PathLike, template: Template) -> np.ndarray:

@@ -1,0 +1,216 @@
+"""Input sanity and rigid alignment of a skin in template topology (paper section 4).
+
+The model (paper sections 3-4) works in the template's frame: metres, +y up, facing +z. A user's
+skin shares the template's topology (vertex ``i`` is mean vertex ``i``), so a Procrustes fit
+through that fixed correspondence tells at once whether the file can be fitted at all, before
+any model is loaded:
+
+1. **Vertex order.** The best similarity transform (scale, rotation or reflection, translation)
+   leaves a residual relative to the body's size. A registered body of any shape and standing
+   pose stays below about 0.1 (model samples at 1.5 SD: 0.03-0.09); a file whose vertices are
+   not in the template's order is near 1. Above :data:`ORDER_RESIDUAL` the file is refused.
+2. **Units and stature.** The height is the body's extent along the model's vertical after the
+   best rotation, so it does not depend on how the file is turned. A height that is plausible
+   in centimetres, millimetres or inches is refused with the conversion to apply; any other
+   height outside :data:`STATURE_RANGE_M` is refused as implausible.
+3. **Orientation.** A reflection fitting better than every rotation means a mirrored body (or
+   one with its y axis flipped); a best rotation that tilts the up axis by more than
+   :data:`MAX_TILT_DEG` means a body lying down, upside down or in a z-up file. Each is refused
+   with the coordinate change that fixes it.
+4. **Alignment.** A body that passes is turned about +y by the angle that best maps it onto the
+   mean skin (closed-form 2D Procrustes in the horizontal plane, any angle) and translated so
+   that its pelvis band lands on the mean's (see :func:`pelvis_band`); no scaling, no tilt
+   correction (a forward lean is shape). Both steps commute with any rotation about +y and any
+   translation of the input, so the aligned skin does not depend on where the scan stands.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import InvalidInputError
+from .template import N_SKIN, Template
+
+#: Largest accepted similarity-Procrustes residual, relative to the mean skin's RMS radius.
+ORDER_RESIDUAL = 0.3
+#: Plausible adult stature in metres (issue-level bound for the model's population).
+STATURE_RANGE_M = (1.2, 2.3)
+#: Largest accepted tilt of the body's up axis away from +y, in degrees.
+MAX_TILT_DEG = 20.0
+#: Tilt (degrees) and relative residual above which an accepted body gets a warning.
+WARN_TILT_DEG = 5.0
+WARN_RESIDUAL = 0.15
+
+#: (name, metres per unit, how to convert) of the units recognised from the height.
+_UNITS = (("centimetres", 0.01, "divide the coordinates by 100"),
+          ("millimetres", 0.001, "divide the coordinates by 1000"),
+          ("inches", 0.0254, "multiply the coordinates by 0.0254"))
+
+# Coordinate changes that bring a body whose up axis lies along a scan axis back to +y up,
+# keyed by that axis (row-vector convention, as a user would type them).
+_UP_FIXES = {(2, 1): "(x, y, z) -> (x, z, -y)", (2, -1): "(x, y, z) -> (x, -z, y)",
+             (0, 1): "(x, y, z) -> (-y, x, z)", (0, -1): "(x, y, z) -> (y, -x, z)"}
+
+
+def units_problem(height: float, lo: float, hi: float) -> str | None:
+    """Why a body ``height`` units tall is not a body in metres, or None when it is.
+
+    ``lo``-``hi`` is the plausible range in metres; a height inside it read in centimetres,
+    millimetres or inches names that unit and the conversion.
+    """
+    if lo <= height <= hi:
+        return None
+    for unit, metres, fix in _UNITS:
+        if lo <= height * metres <= hi:
+            return (f"body is {height:.4g} units tall, which looks like {unit}; tailorme works "
+                    f"in metres ({fix})")
+    return (f"body is {height:.4g} m tall, outside the plausible stature {lo}-{hi} m "
+            f"(wrong units, or not a whole body?)")
+
+
+def pelvis_band(template: Template) -> np.ndarray:
+    """(k,) mean-skin vertices at 42-57 % of its height within 0.21 m of the mid-plane.
+
+    The model's bodies are pinned near the pelvis (their per-vertex spread is smallest there,
+    about 5 mm against 22 mm for the whole body's centroid, measured on 120 decoded samples),
+    so translating by this band keeps a body from the model's own population where it is.
+    """
+    def build() -> np.ndarray:
+        m = template.mean_skin
+        y = (m[:, 1] - m[:, 1].min()) / np.ptp(m[:, 1])
+        return np.flatnonzero((y >= 0.42) & (y <= 0.57) & (np.abs(m[:, 0]) <= 0.21))
+    return template.derived("align_pelvis_band", build)
+
+
+def _yaw(angle_deg: float) -> np.ndarray:
+    a = math.radians(angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _tilt_deg(rotation: np.ndarray) -> float:
+    """Angle between +y and the image of +y under ``rotation`` (3, 3)."""
+    return math.degrees(math.acos(float(np.clip(rotation[1, 1], -1.0, 1.0))))
+
+
+def _kabsch(x: np.ndarray, m: np.ndarray):
+    """Best rotation and best reflection of centred ``x`` onto centred ``m`` (both (n, 3)).
+
+    Returns ``[(relative residual, R), ...]`` for det R = +1 and det R = -1, each with the
+    optimal scale, so the residual is unit-free: sqrt(min_s |s R x - m|^2 / |m|^2).
+    """
+    h = x.T @ m
+    u, sv, vt = np.linalg.svd(h)
+    sigma = 1.0 if np.linalg.det(vt.T @ u.T) > 0 else -1.0
+    xx, mm = float((x * x).sum()), float((m * m).sum())
+    out = []
+    for d in (sigma, -sigma):  # proper first, then improper
+        r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+        trace = sv[0] + sv[1] + d * sv[2]
+        out.append((math.sqrt(max(mm - trace * trace / xx, 0.0) / mm), r))
+    return out
+
+
+def _orientation_problem(rotation: np.ndarray, mirrored: bool) -> str | None:
+    """One sentence on what is wrong with a body whose best fit is ``rotation`` (3, 3)."""
+    if mirrored:
+        # A reflection composed with a y flip is proper: if that is upright, y was flipped.
+        if _tilt_deg(rotation @ np.diag([1.0, -1.0, 1.0])) <= MAX_TILT_DEG:
+            return "body is upside down and mirrored (its y axis is flipped): negate the y coordinates"
+        return ("body is mirrored (left and right swapped, a reflection of the template's "
+                "body): negate the x coordinates")
+    tilt = _tilt_deg(rotation)
+    if tilt <= MAX_TILT_DEG:
+        return None
+    if tilt >= 135.0:
+        return ("body is upside down (its head points to -y): rotate it 180 degrees about a "
+                "horizontal axis, e.g. negate the y and z coordinates")
+    up = rotation[1]  # the scan direction that the best rotation maps to +y
+    axis = int(np.argmax(np.abs(up)))
+    fix = _UP_FIXES.get((axis, int(np.sign(up[axis])))) if abs(up[axis]) > 0.9 else None
+    sign = "-" if up[axis] < 0 else "+"
+    where = f"along {sign}{'xyz'[axis]}" if fix else f"{tilt:.0f} degrees from +y"
+    return (f"body is not standing upright (its up axis is {where}; tailorme expects +y up, "
+            f"facing +z)" + (f": use {fix}" if fix else ": rotate it so that the head points to +y"))
+
+
+def align_skin(skin: np.ndarray, template: Template, *, name: str = "skin",
+               align: bool = True) -> tuple[np.ndarray, dict]:
+    """Check a (23752, 3) skin in template topology and align it to the model frame.
+
+    Returns the aligned skin (23752, 3) float64 metres and a JSON-ready report: ``units``,
+    ``transform`` (4x4, scan -> model, column vectors), ``yaw_deg``, ``translation_m``,
+    ``tilt_deg``, ``height_m``, ``size_ratio`` (to the mean skin), ``procrustes_residual_mm``
+    (RMS distance of the aligned skin to the mean skin) and ``warnings``. With ``align=False``
+    the checks run but the skin is returned unchanged (identity transform).
+
+    Raises :class:`InvalidInputError` with one line naming ``name`` and the fix.
+    """
+    x = np.asarray(skin, dtype=np.float64)
+    if x.shape != (N_SKIN, 3):
+        raise InvalidInputError(f"{name}: expected a ({N_SKIN}, 3) skin, got {x.shape}")
+    if not np.isfinite(x).all():
+        bad = int((~np.isfinite(x)).any(axis=1).sum())
+        raise InvalidInputError(f"{name}: skin has NaN or infinite coordinates ({bad} vertices)")
+    mean = template.mean_skin
+    # Normalise first so that huge (finite) coordinates cannot overflow the squares.
+    xc = x - x.mean(axis=0)
+    extent = float(np.abs(xc).max())
+    if extent == 0.0:
+        raise InvalidInputError(f"{name}: all vertices coincide (not a body)")
+    mc = mean - mean.mean(axis=0)
+    (res_p, rot_p), (res_m, rot_m) = _kabsch(xc / extent, mc)
+    mirrored = res_m < res_p
+    residual, rotation = (res_m, rot_m) if mirrored else (res_p, rot_p)
+    if residual > ORDER_RESIDUAL:
+        raise InvalidInputError(
+            f"{name}: the vertices are not in the template's vertex order (no rigid fit maps "
+            f"them onto the template; residual {residual:.2f} of the body's size, a registered "
+            f"body stays below {ORDER_RESIDUAL}): the skin must be registered to the template "
+            f"first ({N_SKIN} vertices in the template's order)")
+    height = float(np.ptp(xc @ rotation[1]))
+    problem = units_problem(height, *STATURE_RANGE_M)
+    if problem is None:
+        problem = _orientation_problem(rotation, mirrored)
+    if problem is not None:
+        raise InvalidInputError(f"{name}: {problem}")
+
+    # Yaw: closed-form 2D Procrustes in the horizontal plane (any angle, including 180).
+    a = float((xc[:, 0] * mc[:, 0] + xc[:, 2] * mc[:, 2]).sum())
+    b = float((xc[:, 2] * mc[:, 0] - xc[:, 0] * mc[:, 2]).sum())
+    yaw = math.degrees(math.atan2(b, a)) if align else 0.0
+    r = _yaw(yaw)
+    band = pelvis_band(template)
+    t = mean[band].mean(axis=0) - r @ x[band].mean(axis=0) if align else np.zeros(3)
+    aligned = x @ r.T + t
+    rms = float(np.sqrt(((aligned - mean) ** 2).sum(axis=1).mean()))
+    tilt = _tilt_deg(rotation)
+    warnings = []
+    if tilt > WARN_TILT_DEG:
+        warnings.append(f"body is tilted {tilt:.1f} degrees from +y; only the rotation about "
+                        f"+y is corrected")
+    if residual > WARN_RESIDUAL:
+        warnings.append(f"body is far from the template's shape (relative Procrustes residual "
+                        f"{residual:.2f}); check its registration")
+    transform = np.eye(4)
+    transform[:3, :3], transform[:3, 3] = r, t
+    report = {
+        "units": "m",
+        "transform": transform.round(12).tolist(),
+        "yaw_deg": round(yaw, 6),
+        "translation_m": t.round(9).tolist(),
+        "tilt_deg": round(tilt, 3),
+        "height_m": round(float(np.ptp(aligned[:, 1])), 6),
+        "size_ratio": round(float(np.sqrt((xc ** 2).sum() / (mc ** 2).sum())), 6),
+        "procrustes_residual_mm": round(1000.0 * rms, 3),
+        "warnings": warnings,
+    }
+    return aligned, report
+
+
+def to_scan_frame(points: np.ndarray, report: dict) -> np.ndarray:
+    """Map model-frame points (..., 3) back to the scan's frame (inverse of the transform)."""
+    tr = np.asarray(report["transform"], dtype=np.float64)
+    return (np.asarray(points, dtype=np.float64) - tr[:3, 3]) @ tr[:3, :3]

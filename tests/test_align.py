@@ -1,0 +1,140 @@
+"""Input sanity and rigid alignment of skins in template topology (tailorme.core.align)."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from tailorme.core.align import align_skin, pelvis_band, to_scan_frame
+from tailorme.core.io import write_mesh
+from tailorme.core.meshio import load_scan, load_skin
+from tailorme.errors import InvalidInputError
+
+
+def yaw(deg):
+    a = math.radians(deg)
+    return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+
+
+def about_x(deg):
+    a = math.radians(deg)
+    return np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+
+
+def refused(skin, template, *words):
+    with pytest.raises(InvalidInputError) as info:
+        align_skin(skin, template, name="scan.ply")
+    msg = str(info.value)
+    assert "\n" not in msg and msg.startswith("scan.ply: ")
+    for w in words:
+        assert w in msg, msg
+    return msg
+
+
+def test_mean_skin_is_left_exactly_where_it_is(template):
+    aligned, rep = align_skin(template.mean_skin, template)
+    assert np.array_equal(aligned, template.mean_skin)
+    assert rep["yaw_deg"] == 0 and rep["translation_m"] == [0, 0, 0]
+    assert rep["procrustes_residual_mm"] == 0 and rep["warnings"] == []
+    assert abs(rep["height_m"] - 1.6476) < 1e-3
+    json.dumps(rep)
+
+
+@pytest.mark.parametrize("angle", [37.0, -90.0, 180.0, 123.4])
+def test_turned_and_moved_body_aligns_to_the_same_skin(template, bodies, angle):
+    body = bodies[1].skin
+    ref, rep0 = align_skin(body, template)
+    moved = body @ yaw(angle).T + np.array([100.0, -3.0, 57.0])
+    aligned, rep = align_skin(moved, template)
+    assert np.abs(aligned - ref).max() < 1e-6
+    assert abs(((rep["yaw_deg"] - rep0["yaw_deg"] + angle + 180) % 360) - 180) < 1e-6
+    assert rep["procrustes_residual_mm"] == pytest.approx(rep0["procrustes_residual_mm"], abs=1e-6)
+    # the reported transform maps the input onto the aligned skin, and back
+    tr = np.asarray(rep["transform"])
+    assert np.abs(moved @ tr[:3, :3].T + tr[:3, 3] - aligned).max() < 1e-6
+    assert np.abs(to_scan_frame(aligned, rep) - moved).max() < 1e-6
+    assert abs(np.linalg.det(tr[:3, :3]) - 1) < 1e-12 and abs(tr[1, 1] - 1) < 1e-12
+
+
+def test_translation_pins_the_pelvis_band(template, bodies):
+    band = pelvis_band(template)
+    assert 500 < len(band) < 3000
+    for body in bodies:
+        aligned, rep = align_skin(body.skin + [0.0, 0.3, 0.0], template)
+        assert np.abs(aligned[band].mean(0) - template.mean_skin[band].mean(0)).max() < 1e-9
+        assert rep["procrustes_residual_mm"] < 60 and rep["tilt_deg"] < 5
+
+
+def test_shuffled_vertices_are_refused(template):
+    rng = np.random.default_rng(1)
+    m = template.mean_skin
+    refused(m[rng.permutation(len(m))] + 100, template, "vertex order", "registered")
+    part = m.copy()
+    idx = rng.choice(len(m), len(m) // 10, replace=False)
+    part[idx] = m[np.roll(idx, 1)]
+    refused(part, template, "vertex order")
+
+
+@pytest.mark.parametrize("flip, words", [
+    ([-1, 1, 1], ("mirrored", "negate the x")),
+    ([1, 1, -1], ("mirrored", "negate the x")),
+    ([1, -1, 1], ("upside down", "negate the y")),
+    ([1, -1, -1], ("upside down", "rotate it 180")),
+    ([-1, -1, 1], ("upside down", "rotate it 180")),
+])
+def test_mirrored_and_upside_down_bodies_name_the_fix(template, flip, words):
+    refused(template.mean_skin * flip + 5, template, *words)
+
+
+def test_lying_and_tilted_bodies(template):
+    m = template.mean_skin
+    msg = refused(m @ about_x(90).T, template, "not standing upright", "(x, y, z) -> (x, z, -y)")
+    assert "+z" in msg
+    refused(m @ about_x(-90).T, template, "(x, y, z) -> (x, -z, y)")
+    refused(m @ about_x(35).T, template, "35 degrees from +y")
+    aligned, rep = align_skin(m @ about_x(10).T, template)
+    assert abs(rep["tilt_deg"] - 10) < 0.01 and "tilted" in rep["warnings"][0]
+    assert abs(np.ptp(aligned[:, 1]) - np.ptp((m @ about_x(10).T)[:, 1])) < 1e-9  # no tilt fix
+
+
+@pytest.mark.parametrize("scale, words", [
+    (100, ("centimetres", "divide the coordinates by 100")),
+    (1000, ("millimetres", "divide the coordinates by 1000")),
+    (1 / 0.0254, ("inches", "0.0254")),
+    (0.5, ("0.8238 m tall", "1.2-2.3 m")),
+    (1.5, ("2.471 m tall",)),
+])
+def test_units_and_stature_from_the_height(template, scale, words):
+    refused(template.mean_skin @ yaw(70).T * scale, template, *words)
+
+
+def test_huge_finite_and_degenerate_coordinates(template):
+    refused(template.mean_skin * 1e300, template, "m tall")
+    refused(np.ones_like(template.mean_skin), template, "coincide")
+    bad = template.mean_skin.copy()
+    bad[7] = np.inf
+    refused(bad, template, "NaN or infinite", "1 vertices")
+
+
+def test_load_scan_reads_checks_and_aligns_a_file(tmp_path, template):
+    moved = template.mean_skin @ yaw(-37).T + 100
+    path = write_mesh(tmp_path / "s.ply", moved, template.skin_faces)
+    scan = load_scan(path, template)
+    assert np.abs(scan.skin - template.mean_skin).max() < 1e-6
+    assert scan.report["path"] == "s.ply" and abs(scan.report["yaw_deg"] - 37) < 1e-6
+    assert np.allclose(scan.report["translation_m"], -(np.full(3, 100.0) @ yaw(37).T), atol=1e-6)
+    kept = load_scan(path, template, align=False)
+    assert np.array_equal(kept.skin, moved) and kept.report["yaw_deg"] == 0
+    with pytest.raises(InvalidInputError, match="upside down"):
+        load_scan(write_mesh(tmp_path / "u.ply", template.mean_skin * [1, -1, -1],
+                             template.skin_faces), template)
+    with pytest.raises(InvalidInputError, match="triangulation"):
+        load_scan(write_mesh(tmp_path / "f.ply", moved, template.skin_faces[::-1][:, ::-1][1:]),
+                  template)
+
+
+def test_load_skin_names_centimetres(tmp_path, template):
+    cm = write_mesh(tmp_path / "cm.ply", template.mean_skin * 100, template.skin_faces)
+    with pytest.raises(InvalidInputError, match="centimetres.*divide the coordinates by 100"):
+        load_skin(cm, template)
