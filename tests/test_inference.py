@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from tailorme.shape.edit import EditRequest, Editor, leg_skin_vertices
+from tailorme.shape.edit import EditConfig, EditRequest, Editor, leg_skin_vertices
 from tailorme.errors import InvalidInputError
 from tailorme.shape.fit import FitConfig, Fitter
 from tailorme.core.layers import Layers
@@ -105,12 +105,33 @@ def test_edit_rejects_bad_requests(model, fits):
     code = fits["paper"].code[0]
     with pytest.raises(InvalidInputError, match="unknown measurement 'neck'"):
         ed(code, EditRequest(changes={"neck": 0.01}))
-    with pytest.raises(InvalidInputError, match="metres"):
+    # ranges of the model's population: the message names the range
+    lo, hi = model.card.target_range("waist")
+    assert 0.0 < lo < 0.75 < hi < 1.5
+    with pytest.raises(InvalidInputError, match=rf"waist target 800 m is outside {lo:.3f}"):
         ed(code, EditRequest(targets={"waist": 800.0}))
-    with pytest.raises(InvalidInputError, match="larger than 1 m"):
+    with pytest.raises(InvalidInputError, match=r"waist change -50 m .*\+-4 SD"):
         ed(code, EditRequest(changes={"waist": -50.0}))
     with pytest.raises(InvalidInputError, match="not both"):
         ed(code, EditRequest(changes={"waist": 0.01}, targets={"waist": 0.8}))
+    with pytest.raises(InvalidInputError, match=r"latent 3 = 1e\+30 is outside"):
+        ed(code, EditRequest(latents={3: 1e30}))
+    with pytest.raises(InvalidInputError, match="out of range 0..102"):
+        ed(code, EditRequest(latents={999: 1.0}))
+    with pytest.raises(InvalidInputError, match="finite|outside"):
+        ed(code, EditRequest(changes={"hip": float("nan")}))
+
+
+def test_edit_config_bounds_the_solve(model, person, fits):
+    """Every option of the editor is an EditConfig field; the solve stops at its bound."""
+    with pytest.raises(InvalidInputError, match="edit direction"):
+        EditConfig(direction="sideways")
+    with pytest.raises(InvalidInputError, match="hold policy"):
+        EditConfig(hold="some")
+    ed = Editor(model, EditConfig(max_iter=1, local=False))
+    res = ed(fits["paper"].code[0], EditRequest(changes={"hip": 0.06}), scan=person[1].skin)
+    assert res.iterations == 1 and res.stopped == "iterations"
+    assert abs(res.errors_mm["hip"]) > 0.5  # one iteration does not meet a 6 cm change
 
 
 def test_arm_edit_is_local(model, person, fits, template):
@@ -186,3 +207,37 @@ def test_samples_are_plausible_people(model, template):
         assert 1.4 < h < 1.95
     assert np.all(model.decode(codes).shape == torch.Size([3, 37143, 3]))
     assert N_WRAP == 13391
+
+
+def test_body_regions_partition_the_skin_outside_e(template):
+    from tailorme.shape.edit import body_regions
+
+    reg = body_regions(template)
+    allv = np.concatenate(list(reg.values()))
+    assert len(allv) == len(np.unique(allv)) == int((~template.excluded_mask).sum())
+    x, y = np.abs(template.mean_skin[:, 0]), template.mean_skin[:, 1]
+    assert x[reg["arms"]].mean() > x[reg["torso"]].mean() + 0.1
+    assert y[reg["legs"]].max() < y[reg["torso"]].mean() < y[reg["arms"]].max()
+    assert min(len(v) for v in reg.values()) > 1000
+
+
+def test_pipeline_fit_reports_region_errors_and_quality(model, person):
+    from tailorme.shape.pipeline import MAX_FIT_ERROR_MM, Pipeline
+    from tailorme.shape.post import PostConfig
+
+    pipe = Pipeline(model, FitConfig(method="fast"), PostConfig(bones=False),
+                    EditConfig(max_iter=3))
+    assert pipe.edit_config.max_iter == 3 and pipe.post_config.bones is False
+    steps = []
+    oc = pipe.fit(person[1].skin, progress=steps.append)
+    assert steps == ["fit", "post"]
+    err = oc.fit_errors_mm
+    assert set(err) == {"all", "outside_e", "torso", "arms", "legs"}
+    assert 0 < err["outside_e"] < 4.0 and all(v < 6.0 for v in err.values()), err
+    q = oc.summary()["quality"]
+    assert q["passed"] and q["thresholds"]["fit_error_outside_e_mm"] == MAX_FIT_ERROR_MM
+    assert q["figures"]["fit_error_outside_e_mm"] == pytest.approx(err["outside_e"])
+    # samples stream: the first block is model.sample's own draw
+    first = next(pipe.samples(300, seed=1))
+    assert np.allclose(first.code, model.sample(256, seed=1)[0])
+    assert first.quality["passed"] and first.fit_errors_mm is None

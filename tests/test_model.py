@@ -1,5 +1,6 @@
 """SpiralNet++ autoencoder and the quadruplet cross-correlation loss (paper Eq. 3-5)."""
 
+import json
 import math
 
 import numpy as np
@@ -106,11 +107,34 @@ def test_latent_layout():
         assert torch.equal(a, b)
     with pytest.raises(ValueError):
         build_code(parts[0], parts[2][:, :3], parts[2], parts[3][:, :2])
+    # the meaning of the entries: slots, parts, matrix columns
+    assert lay.measurements == ("torso_length", "arm_length", "leg_length", "chest", "waist",
+                                "abdomen", "hip")
+    assert [lay.slot(n) for n in lay.measurements] == [48, 49, 50, 99, 100, 101, 102]
+    np.testing.assert_array_equal(lay.part("skeleton"), np.r_[0:51])
+    np.testing.assert_array_equal(lay.part("soft"), np.r_[51:103])
+    assert (lay.part_of(50), lay.part_of(51)) == ("skeleton", "soft")
+    with pytest.raises(ValueError, match="neck"):
+        lay.slot("neck")
+    with pytest.raises(ValueError, match="out of range"):
+        lay.part_of(103)
+    values = {n: np.arange(2.0) + i for i, n in enumerate(lay.measurements)}
+    m = lay.measurement_matrix(values)
+    assert m.shape == (2, 7) and m[1, 4] == 5.0
+    rows = [{n: float(values[n][b]) for n in lay.measurements} for b in range(2)]
+    np.testing.assert_array_equal(lay.measurement_matrix(rows), m)
+    np.testing.assert_array_equal(lay.measurement_matrix(values, ["hip", "chest"]), m[:, [6, 3]])
 
 
 def test_config_json():
     cfg = ModelConfig()
     assert ModelConfig.from_json(cfg.to_json()) == cfg
+    small = ModelConfig(channels=(8, 16), layout=LatentLayout(4, 5))
+    assert ModelConfig.from_json(small.to_json()) == small and small.n_code == 16
+    # the flat keys every checkpoint holds
+    assert json.loads(cfg.to_json()) == {
+        "channels": [32, 32, 32, 64], "spiral_length": 9, "n_skel": 48, "n_soft": 48,
+        "n_skel_meas": 3, "n_soft_meas": 4, "measurements": list(cfg.measurements)}
     assert (cfg.n_latent, cfg.n_code) == (96, 103)
     hc = H.HierarchyConfig()
     assert H.HierarchyConfig.from_json(hc.to_json()) == hc
@@ -157,7 +181,7 @@ def small_net():
     (V1, F1), (V2, F2) = hull_sphere(200, 1, (0.5, 1.0, 0.5)), hull_sphere(320, 2)
     h = H.build_layered([(V1, F1), (V2 + 2.0, F2)], ("a", "b"),
                         H.HierarchyConfig(coarsest=None, factor=2))
-    cfg = ModelConfig(channels=(8, 8, 8, 16), n_skel=4, n_soft=4)
+    cfg = ModelConfig(channels=(8, 8, 8, 16), layout=LatentLayout(n_skel=4, n_soft=4))
     torch.manual_seed(0)
     return TailorMeNet(h, cfg), h
 

@@ -8,8 +8,9 @@ The front door (everything a user needs, imported lazily so ``import tailorme`` 
 
     import tailorme
     model = tailorme.TailorMe.load("female")
-    pipe = tailorme.Pipeline(model)
+    pipe = tailorme.Pipeline(model, edit_config=tailorme.EditConfig(local=True))
     out = pipe.edit(skin, tailorme.EditRequest(changes={"waist": -0.05}))
+    out.summary()["quality"]["passed"]
 
 Subpackages are the system's stages, each importing only those below it
 (``mesh`` < ``core`` < ``population`` < ``learn`` < ``shape`` < ``app``; ``errors`` and
@@ -31,18 +32,21 @@ _EXPORTS = {
     "Template": "tailorme.core.template",
     "load_template": "tailorme.core.template",
     "Layers": "tailorme.core.layers",
+    "LatentLayout": "tailorme.learn.latent",
     "measure": "tailorme.core.measure",
     "MEASUREMENTS": "tailorme.core.measure",
     "read_mesh": "tailorme.core.io",
     "write_mesh": "tailorme.core.io",
     "VolumetricTransfer": "tailorme.population.transfer",
     "TailorMe": "tailorme.shape.model",
+    "ModelCard": "tailorme.shape.card",
     "FitConfig": "tailorme.shape.fit",
     "EditRequest": "tailorme.shape.edit",
     "EditConfig": "tailorme.shape.edit",
     "PostConfig": "tailorme.shape.post",
     "CollisionConfig": "tailorme.core.collision",
     "Pipeline": "tailorme.shape.pipeline",
+    "Outcome": "tailorme.shape.pipeline",
     "export_body": "tailorme.shape.export",
 }
 

@@ -30,8 +30,9 @@ import torch
 from torch.utils.data import Dataset
 
 from ..errors import InvalidInputError
-from ..core.measure import MEASUREMENTS, measure_batch
+from ..core.measure import measure_batch
 from ..core.template import N_WRAP, Template
+from .latent import DEFAULT_LAYOUT
 
 
 def population_hash(subjects, template: Template) -> str:
@@ -44,10 +45,10 @@ def population_hash(subjects, template: Template) -> str:
     return h.hexdigest()[:20]
 
 
-def measurement_matrix(wraps, skins, template: Template) -> np.ndarray:
-    """(B, 7) measurements in metres, in :data:`~tailorme.core.measure.MEASUREMENTS` order."""
-    m = measure_batch(wraps, skins, template)
-    return np.stack([np.asarray(m[name], dtype=np.float64) for name in MEASUREMENTS], axis=1)
+def measure_samples(wraps, skins, template: Template) -> np.ndarray:
+    """(B, 7) measurements in metres of (B, 13391, 3) wraps and (B, 23752, 3) skins, columns
+    in the code's order (:attr:`~tailorme.learn.latent.LatentLayout.measurements`)."""
+    return DEFAULT_LAYOUT.measurement_matrix(measure_batch(wraps, skins, template))
 
 
 def subject_arrays(subjects, template: Template) -> tuple[np.ndarray, np.ndarray]:
@@ -55,7 +56,7 @@ def subject_arrays(subjects, template: Template) -> tuple[np.ndarray, np.ndarray
     if not subjects:
         raise InvalidInputError("no subjects")
     x = np.stack([s.layers.sample() for s in subjects])
-    return x, measurement_matrix(x[:, :N_WRAP], x[:, N_WRAP:], template)
+    return x, measure_samples(x[:, :N_WRAP], x[:, N_WRAP:], template)
 
 
 def statistics(subjects, template: Template) -> dict[str, np.ndarray]:
@@ -150,7 +151,7 @@ class SampleGenerator:
         skel, tissue = np.asarray(skel, dtype=np.int64), np.asarray(tissue, dtype=np.int64)
         B = len(skel)
         x = np.empty((B, self.samples.shape[1], 3), dtype=np.float32)
-        meas = np.empty((B, len(MEASUREMENTS)))
+        meas = np.empty((B, len(DEFAULT_LAYOUT.measurements)))
         todo = []
         for b, (a, t) in enumerate(zip(skel, tissue)):
             if a == t:
@@ -175,7 +176,7 @@ class SampleGenerator:
             wraps = self.samples[skel[todo], :N_WRAP]
             skins32 = skins.astype(np.float32)
             # measure what the network sees (float32 rounding) so cache hits are identical
-            m = measurement_matrix(wraps, skins32.astype(np.float64), self.template)
+            m = measure_samples(wraps, skins32.astype(np.float64), self.template)
             for r, b in enumerate(todo):
                 x[b, :N_WRAP] = self.samples[skel[b], :N_WRAP]
                 x[b, N_WRAP:] = skins32[r]

@@ -33,7 +33,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
+
+from ..core.measure import SKIN_MEASUREMENTS, WRAP_MEASUREMENTS
+from ..errors import InvalidInputError
 
 PAIRS = {  # name -> (part, row A in the quadruplet, row B)
     "skel_k": ("skel", 0, 1),   # X_km vs X_kn share skeleton k
@@ -43,18 +47,54 @@ PAIRS = {  # name -> (part, row A in the quadruplet, row B)
 }
 
 
+PARTS = ("skeleton", "soft")
+
+
 @dataclass(frozen=True)
 class LatentLayout:
-    """Sizes of the four parts of the code, in code order."""
+    """What each entry of the code means (paper section 4, Fig. 4): the sizes of the four parts,
+    in code order, and the measurements injected into the two measurement parts.
+
+    ``skel_measurements`` are measured on the skeleton wrap and sit in ``m_skel``,
+    ``soft_measurements`` on the skin and sit in ``m_soft``; :attr:`measurements` is their
+    concatenation, the order of every (B, k) measurement matrix and of the model's
+    measurement statistics.
+    """
 
     n_skel: int = 48
-    n_skel_meas: int = 3
     n_soft: int = 48
-    n_soft_meas: int = 4
+    skel_measurements: tuple[str, ...] = WRAP_MEASUREMENTS
+    soft_measurements: tuple[str, ...] = SKIN_MEASUREMENTS
+
+    def __post_init__(self):
+        names = self.measurements
+        if len(set(names)) != len(names):
+            raise ValueError(f"measurement names repeat: {names}")
+        if self.n_skel < 1 or self.n_soft < 1:
+            raise ValueError("the skeleton and soft-tissue latents need at least one entry each")
+
+    # sizes ----------------------------------------------------------------------------------
+    @property
+    def n_skel_meas(self) -> int:
+        return len(self.skel_measurements)
+
+    @property
+    def n_soft_meas(self) -> int:
+        return len(self.soft_measurements)
+
+    @property
+    def n_latent(self) -> int:
+        """Encoder outputs (z_skel and z_soft; 96)."""
+        return self.n_skel + self.n_soft
+
+    @property
+    def measurements(self) -> tuple[str, ...]:
+        """Injected measurement names in matrix order (skeleton first)."""
+        return tuple(self.skel_measurements) + tuple(self.soft_measurements)
 
     @property
     def size(self) -> int:
-        return self.n_skel + self.n_skel_meas + self.n_soft + self.n_soft_meas
+        return self.n_latent + self.n_skel_meas + self.n_soft_meas
 
     @property
     def slices(self) -> dict[str, slice]:
@@ -66,6 +106,54 @@ class LatentLayout:
             start += n
         return out
 
+    # meaning of an entry ---------------------------------------------------------------------
+    def index(self, name: str) -> int:
+        """Position of measurement ``name`` in :attr:`measurements` (matrix column)."""
+        if name not in self.measurements:
+            raise InvalidInputError(f"unknown measurement {name!r} (known: "
+                                    f"{', '.join(self.measurements)})")
+        return self.measurements.index(name)
+
+    def slot(self, name: str) -> int:
+        """Index in the code of measurement ``name``'s injected z-score."""
+        k, s = self.index(name), self.slices
+        if k < self.n_skel_meas:
+            return s["m_skel"].start + k
+        return s["m_soft"].start + k - self.n_skel_meas
+
+    def part(self, which: str) -> np.ndarray:
+        """Code indices of part ``"skeleton"`` (z_skel, m_skel) or ``"soft"`` (z_soft, m_soft)."""
+        s = self.slices
+        if which == "skeleton":
+            return np.r_[s["z_skel"], s["m_skel"]]
+        if which == "soft":
+            return np.r_[s["z_soft"], s["m_soft"]]
+        raise ValueError(f"unknown latent part {which!r} (use {' or '.join(PARTS)})")
+
+    def part_of(self, index: int) -> str:
+        """``"skeleton"`` or ``"soft"``: the part code entry ``index`` belongs to."""
+        if not 0 <= int(index) < self.size:
+            raise InvalidInputError(f"latent index {index} out of range 0..{self.size - 1}")
+        return "skeleton" if int(index) < self.slices["z_soft"].start else "soft"
+
+    def is_skeleton_measurement(self, name: str) -> bool:
+        return self.index(name) < self.n_skel_meas
+
+    def measurement_matrix(self, values, names=None) -> np.ndarray:
+        """(B, k) float64 matrix of measurement values (metres), columns ``names`` (default:
+        :attr:`measurements`). ``values``: a dict name -> scalar or (B,) array (as
+        :func:`~tailorme.core.measure.measure_batch` returns), or a list of B such dicts."""
+        names = self.measurements if names is None else tuple(names)
+        for n in names:
+            self.index(n)
+        if isinstance(values, dict):
+            cols = [np.atleast_1d(np.asarray(values[n], dtype=np.float64)) for n in names]
+            return np.stack(cols, axis=1) if cols else np.zeros((0, 0))
+        rows = list(values)
+        return np.array([[float(r[n]) for n in names] for r in rows],
+                        dtype=np.float64).reshape(len(rows), len(names))
+
+    # building and splitting codes --------------------------------------------------------------
     def build(self, z_skel, m_skel, z_soft, m_soft) -> torch.Tensor:
         """(B, size) code from its four parts (each (B, n))."""
         for t, n in ((z_skel, self.n_skel), (m_skel, self.n_skel_meas),

@@ -22,41 +22,49 @@ from __future__ import annotations
 
 import json
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .latent import LatentLayout
-from ..core.measure import MEASUREMENTS
+from .latent import DEFAULT_LAYOUT, LatentLayout
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Architecture of :class:`TailorMeNet` (JSON-serialisable)."""
+    """Architecture of :class:`TailorMeNet`; the code's sizes and measurement names come from
+    its :class:`~tailorme.learn.latent.LatentLayout` (JSON-serialisable, flat keys)."""
 
     channels: tuple[int, ...] = (32, 32, 32, 64)
-    n_skel: int = 48
-    n_soft: int = 48
-    n_skel_meas: int = 3
-    n_soft_meas: int = 4
     spiral_length: int = 9
-    measurements: tuple[str, ...] = MEASUREMENTS
-
-    def __post_init__(self):
-        if len(self.measurements) != self.n_skel_meas + self.n_soft_meas:
-            raise ValueError("measurements must name n_skel_meas + n_soft_meas entries")
+    layout: LatentLayout = DEFAULT_LAYOUT
 
     @property
-    def layout(self) -> LatentLayout:
-        return LatentLayout(self.n_skel, self.n_skel_meas, self.n_soft, self.n_soft_meas)
+    def n_skel(self) -> int:
+        return self.layout.n_skel
+
+    @property
+    def n_soft(self) -> int:
+        return self.layout.n_soft
+
+    @property
+    def n_skel_meas(self) -> int:
+        return self.layout.n_skel_meas
+
+    @property
+    def n_soft_meas(self) -> int:
+        return self.layout.n_soft_meas
+
+    @property
+    def measurements(self) -> tuple[str, ...]:
+        return self.layout.measurements
 
     @property
     def n_latent(self) -> int:
         """Encoder output size (96)."""
-        return self.n_skel + self.n_soft
+        return self.layout.n_latent
 
     @property
     def n_code(self) -> int:
@@ -64,13 +72,22 @@ class ModelConfig:
         return self.layout.size
 
     def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
+        """Flat keys (channels, spiral_length, n_skel, n_soft, n_skel_meas, n_soft_meas,
+        measurements), the format every checkpoint holds."""
+        lay = self.layout
+        return json.dumps({"channels": list(self.channels), "spiral_length": self.spiral_length,
+                           "n_skel": lay.n_skel, "n_soft": lay.n_soft,
+                           "n_skel_meas": lay.n_skel_meas, "n_soft_meas": lay.n_soft_meas,
+                           "measurements": list(lay.measurements)}, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> "ModelConfig":
         d = json.loads(text)
-        d["channels"], d["measurements"] = tuple(d["channels"]), tuple(d["measurements"])
-        return cls(**d)
+        names, k = tuple(d["measurements"]), int(d["n_skel_meas"])
+        if len(names) != k + int(d["n_soft_meas"]):
+            raise ValueError("measurements must name n_skel_meas + n_soft_meas entries")
+        layout = LatentLayout(int(d["n_skel"]), int(d["n_soft"]), names[:k], names[k:])
+        return cls(tuple(d["channels"]), int(d["spiral_length"]), layout)
 
 
 # --------------------------------------------------------------------------------------------
@@ -287,7 +304,8 @@ class TailorMeNet(nn.Module):
     def normalize_measurements(self, m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, 7) metres -> (m_skel (B, 3), m_soft (B, 4)) z-scores."""
         z = (m - self.m_mean) / self.m_std
-        return z[:, :self.config.n_skel_meas], z[:, self.config.n_skel_meas:]
+        k = self.layout.n_skel_meas
+        return z[:, :k], z[:, k:]
 
     # network ---------------------------------------------------------------------------------
 
@@ -302,7 +320,7 @@ class TailorMeNet(nn.Module):
         for conv, down in zip(self.enc, self.down):
             h = down(F.elu(conv(h)))
         z = self.enc_lin(h.reshape(h.shape[0], -1))
-        return z[:, :self.config.n_skel], z[:, self.config.n_skel:]
+        return z[:, :self.layout.n_skel], z[:, self.layout.n_skel:]
 
     def code(self, x: torch.Tensor, measurements: torch.Tensor) -> torch.Tensor:
         """(B, 103) latent code of inputs ``x`` with their measurements (B, 7) in metres."""

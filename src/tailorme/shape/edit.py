@@ -1,4 +1,4 @@
-"""Measurement edits, free-latent edits and delta manipulation of a fitted scan (paper 6.4).
+"""Measurement edits, free-latent edits and delta manipulation of a fitted scan (paper 6.5).
 
 An edit starts from a code z~ (a fit, a sample or any code) and changes
 
@@ -7,19 +7,24 @@ An edit starts from a code z~ (a fit, a sample or any code) and changes
   partly follows an injected value), so :class:`Editor` solves for the injected entries until
   the *measured* values of the output layers meet the requests (within ``tol``, 0.5 mm by
   default): Levenberg-Marquardt steps on a finite-difference Jacobian (one batched decode of
-  1 + k codes) with Broyden updates. Measurements not asked for are held at their values
-  before the edit as :meth:`Editor.__call__` describes (``hold_others``), so an arm edit
-  does not drift the legs or the waist;
+  1 + k codes) with Broyden updates, at most ``max_iter`` (15) iterations and
+  ``max_seconds``. Measurements not asked for are held at their values before the edit as
+  :meth:`Editor.__call__` describes (``hold``), so an arm edit does not drift the legs or
+  the waist;
 * free latents (``latents={index: value}``), set as given.
 
+Requests are checked against the model's population first (:class:`~tailorme.shape.card.
+ModelCard`: changes within +-4 SD, targets within the mean +-4 SD, latents within +-5 SD).
+Every option of the editor is a field of :class:`EditConfig`.
+
 With a scan X (the fitted skin), the output skin is the delta manipulation
-``X' = X + g_skin(z) - g_skin(z~)`` (paper 6.4) with the scan's own head stitched back by
-differential coordinates (reference-viewer.md 5.6); the wrap is ``g_skel(z)``. Measurements are
+``X' = X + g_skin(z) - g_skin(z~)`` (paper 6.5, Eq. 11) with the scan's own head stitched back
+by differential coordinates (paper 6.5); the wrap is ``g_skel(z)``. Measurements are
 taken on these output layers (skin girths on X', lengths on the wrap).
 
 Locality (``local``, on by default, beyond the paper): an arm or girth edit changes the body only
 in its region (arms and shoulders; the torso, plus the thighs for the hip), the delta of skin
-and wrap fading out over 8 cm outside it, so that the decoder's small global response to an
+and wrap fading out over ``falloff`` (8 cm) outside it, so that the decoder's small global response to an
 injected value (the legs move when the arms shorten) does not reach the rest of the scan.
 Torso and leg lengths move everything above them and are never confined.
 """
@@ -39,6 +44,8 @@ from ..core.template import N_SKIN, N_WRAP
 
 
 DIRECTIONS = ("injected", "conditional")
+#: ``hold`` policies of :class:`EditConfig` (see :meth:`Editor.__call__`).
+HOLDS = ("auto", "all", "none")
 
 #: Bones whose nearest skin belongs to the region an edit of the measurement may move
 #: (``local`` edits). Leg and torso lengths move everything above them, so they are global.
@@ -52,41 +59,123 @@ REGION_BONES = {
 }
 #: Width of the smooth fall-off of a region's weight, metres along the mean skin.
 REGION_FALLOFF = 0.08
+#: Bones of the arms and legs for :func:`body_regions`; the torso is the rest.
+LIMB_BONES = {"arms": ("humerus", "ulna", "radius", "wrist_bones", "metacarpal", "phalanx_hand"),
+              "legs": ("femur", "patella", "tibia", "fibula", "foot")}
 
 
-def region_weights(template, names) -> np.ndarray | None:
+@dataclass(frozen=True)
+class EditConfig:
+    """Every option of :class:`Editor` (metres unless said otherwise).
+
+    tol : accuracy of the measured edits
+    hold_tol : accuracy of the measurements held
+    hold_cap : residual of a held measurement beyond which the solve compresses it
+    max_iter : Levenberg-Marquardt / Broyden iterations (the solve's bound)
+    max_seconds : wall-clock bound of one solve; :attr:`EditResult.stopped` says which ended it
+    fd_step : finite-difference step of the Jacobian, z-score units
+    max_step : largest change of a coefficient per iteration, z-score units
+    direction : ``"injected"`` (solve for the injected entries only) or ``"conditional"``
+        (move along the population regression of the part's code, :meth:`Editor.directions`)
+    hold : measurements not asked for that are held: ``"auto"``, ``"all"`` or ``"none"``
+        (:meth:`Editor.__call__`)
+    local : confine measurement edits to their body region (:func:`region_weights`)
+    falloff : width of the region weight's smooth fall-off along the mean skin
+    smooth : measure the girths after the post-processing's smoothing step
+    stitch_head : stitch the scan's head back onto the edited skin (differential coordinates)
+    """
+
+    tol: float = 0.0005
+    hold_tol: float = 0.001
+    hold_cap: float = 0.004
+    max_iter: int = 15
+    max_seconds: float = 300.0
+    fd_step: float = 0.25
+    max_step: float = 4.0
+    direction: str = "injected"
+    hold: str = "auto"
+    local: bool = True
+    falloff: float = REGION_FALLOFF
+    smooth: bool = True
+    stitch_head: bool = True
+
+    def __post_init__(self):
+        if self.direction not in DIRECTIONS:
+            raise InvalidInputError(f"unknown edit direction {self.direction!r} (use "
+                                    f"{' or '.join(DIRECTIONS)})")
+        if self.hold not in HOLDS:
+            raise InvalidInputError(f"unknown hold policy {self.hold!r} (use "
+                                    f"{', '.join(HOLDS)})")
+        for name in ("tol", "hold_tol", "hold_cap", "max_seconds", "fd_step", "max_step",
+                     "falloff"):
+            if not getattr(self, name) > 0:
+                raise InvalidInputError(f"EditConfig.{name} must be positive")
+        if not 1 <= self.max_iter <= 1000:
+            raise InvalidInputError("EditConfig.max_iter must be within 1 .. 1000")
+
+
+def nearest_bone_part(template) -> np.ndarray:
+    """(23752,) index into ``template.bones.parts`` of the bone nearest each vertex of the
+    artist's male full wrap (skin numbering): the template's segmentation into bones."""
+    def build():
+        from scipy.spatial import cKDTree
+
+        bones = template.bones
+        pts, owner = [], []
+        for k, (_, f0, f1) in enumerate(bones.parts):
+            v = np.unique(bones.faces[f0:f1])
+            pts.append(bones.vertices[v])
+            owner.append(np.full(len(v), k))
+        tree = cKDTree(np.concatenate(pts))
+        return np.concatenate(owner)[tree.query(template.template_wrap("male"))[1]]
+
+    return template.derived(("edit", "nearest_bone_part"), build)
+
+
+def _parts_named(template, prefixes) -> list[int]:
+    """Indices of the bone parts whose lower-case name starts with, contains ``_`` + or is one
+    of ``prefixes``."""
+    part = [p[0].lower() for p in template.bones.parts]
+    return [k for k, n in enumerate(part)
+            if any(n.startswith(b) or f"_{b}" in n or n == b for b in prefixes)]
+
+
+def body_regions(template) -> dict[str, np.ndarray]:
+    """Skin vertex indices outside E of ``"torso"``, ``"arms"`` and ``"legs"`` (disjoint; by
+    the nearest bone, :data:`LIMB_BONES`; the torso holds the rest: spine, ribs, pelvis,
+    shoulders and neck)."""
+    def build():
+        nearest = nearest_bone_part(template)
+        out = {}
+        rest = ~template.excluded_mask
+        for name, bones in LIMB_BONES.items():
+            m = rest & np.isin(nearest, _parts_named(template, bones))
+            out[name] = np.flatnonzero(m)
+            rest = rest & ~m
+        return {"torso": np.flatnonzero(rest), **out}
+
+    return template.derived(("edit", "body_regions"), build)
+
+
+def region_weights(template, names, falloff: float = REGION_FALLOFF) -> np.ndarray | None:
     """(23752,) weight in [0, 1] of the region that edits of ``names`` may move (skin and
     full-wrap numbering): 1 on the skin nearest the measurement's bones (:data:`REGION_BONES`,
-    segmentation on the artist's male full wrap), 1 - smoothstep over ``REGION_FALLOFF``
-    outside. ``None`` when a name has no region (global edit)."""
+    segmentation on the artist's male full wrap), 1 - smoothstep over ``falloff`` outside.
+    ``None`` when a name has no region (global edit)."""
     names = sorted(set(names))
     if not names or any(n not in REGION_BONES for n in names):
         return None
-    return template.derived(("edit_region", tuple(names)),
-                            lambda: _region_weights(template, names))
+    return template.derived(("edit_region", tuple(names), float(falloff)),
+                            lambda: _region_weights(template, names, falloff))
 
 
-def _region_weights(template, names: list[str]) -> np.ndarray:
-    from scipy.spatial import cKDTree
-
+def _region_weights(template, names: list[str], falloff: float) -> np.ndarray:
     from ..mesh.geometry import geodesic_distance_to
 
-    bones = template.bones
-    pts, owner = [], []
-    for k, (pname, f0, f1) in enumerate(bones.parts):
-        v = np.unique(bones.faces[f0:f1])
-        pts.append(bones.vertices[v])
-        owner.append(np.full(len(v), k))
-    nearest = np.concatenate(owner)[cKDTree(np.concatenate(pts)).query(
-        template.template_wrap("male"))[1]]
-    part = [p[0].lower() for p in bones.parts]
-    allowed = {k for k, n in enumerate(part)
-               if any(n.startswith(b) or f"_{b}" in n or n == b
-                      for name in names for b in REGION_BONES[name])}
-    src = np.flatnonzero(np.isin(nearest, sorted(allowed)))
-    d = geodesic_distance_to(template.mean_skin, template.skin_faces, src,
-                             limit=2 * REGION_FALLOFF)
-    t = np.clip(d / REGION_FALLOFF, 0.0, 1.0)
+    allowed = _parts_named(template, [b for name in names for b in REGION_BONES[name]])
+    src = np.flatnonzero(np.isin(nearest_bone_part(template), allowed))
+    d = geodesic_distance_to(template.mean_skin, template.skin_faces, src, limit=2 * falloff)
+    t = np.clip(d / falloff, 0.0, 1.0)
     return 1.0 - t * t * (3.0 - 2.0 * t)
 
 
@@ -104,7 +193,11 @@ class EditRequest:
 
 @dataclass(frozen=True, eq=False)
 class EditResult:
-    """Edited ``code`` (103,), output ``layers``, measurements before/after (name -> metres)."""
+    """Edited ``code`` (103,), output ``layers``, measurements before/after (name -> metres).
+
+    ``stopped``: what ended the solve: ``"met"`` (every request within its tolerance),
+    ``"iterations"`` (``max_iter`` reached), ``"seconds"`` (``max_seconds`` reached) or
+    ``"none"`` (nothing to solve)."""
 
     code: np.ndarray
     layers: Layers
@@ -113,6 +206,7 @@ class EditResult:
     requested: dict       # name -> requested value (metres)
     iterations: int
     seconds: float
+    stopped: str = "met"
 
     @property
     def errors_mm(self) -> dict:
@@ -120,45 +214,12 @@ class EditResult:
         return {k: 1000.0 * (self.after[k] - v) for k, v in self.requested.items()}
 
 
-def _check_value(name: str, v, absolute: bool) -> float:
-    v = float(v)
-    if not np.isfinite(v):
-        raise InvalidInputError(f"{name}: value must be finite, got {v}")
-    if absolute and not 0.05 < v < 3.0:
-        raise InvalidInputError(f"{name}: target {v} is not a body measurement in metres "
-                                "(expected 0.05 - 3)")
-    if not absolute and abs(v) > 1.0:
-        raise InvalidInputError(f"{name}: change {v} m is larger than 1 m (give metres, "
-                                "e.g. -0.05 for 5 cm less)")
-    return v
-
-
 class Editor:
-    """Edits codes of a :class:`~tailorme.shape.model.TailorMe` model (built once per model).
+    """Edits codes of a :class:`~tailorme.shape.model.TailorMe` model (built once per model),
+    with the options of an :class:`EditConfig`."""
 
-    Parameters
-    ----------
-    tol : accuracy of the measured edits, metres
-    hold_tol : accuracy of the measurements held, metres
-    hold_cap : residual of a held measurement beyond which the solve compresses it, metres
-    max_iter : Newton/Broyden iterations
-    fd_step : finite-difference step of the Jacobian, in z-score units
-    max_step : largest change of a coefficient per iteration (z-score units)
-    direction : ``"injected"`` (solve for the injected entries only) or ``"conditional"``
-        (move along the population regression of the part's code, see :meth:`directions`)
-    local : confine measurement edits to their body region (:func:`region_weights`)
-    smooth : measure the girths after the post-processing's smoothing step
-    """
-
-    def __init__(self, model, tol: float = 0.0005, max_iter: int = 15, fd_step: float = 0.25,
-                 max_step: float = 4.0, direction: str = "injected", local: bool = True,
-                 hold_tol: float = 0.001, hold_cap: float = 0.004, smooth: bool = True):
-        if direction not in DIRECTIONS:
-            raise InvalidInputError(f"unknown edit direction {direction!r} (use "
-                                    f"{' or '.join(DIRECTIONS)})")
-        self.model, self.tol, self.max_iter, self.fd_step = model, tol, max_iter, fd_step
-        self.max_step, self.direction, self.local = max_step, direction, local
-        self.hold_tol, self.hold_cap, self.smooth = hold_tol, hold_cap, smooth
+    def __init__(self, model, config: EditConfig | None = None):
+        self.model, self.config = model, config or EditConfig()
         self.template = model.template
         self._stitcher = None
 
@@ -189,50 +250,51 @@ class Editor:
         """(K, 7) measurements, model order; with ``smooth`` the girths are taken after the
         post-processing's smoothing step (what is exported: the decoder's small bumps would
         otherwise widen the convex-hull girths)."""
-        if self.smooth:
+        if self.config.smooth:
             from .post import smooth_skin
 
             skins = np.stack([smooth_skin(s, self.template) for s in skins])
         m = measure_batch(wraps, skins, self.template)
-        return np.stack([np.asarray(m[k], dtype=np.float64) for k in self.model.measurements], 1)
+        return self.model.layout.measurement_matrix(m)
 
     # the edit ------------------------------------------------------------------------------
     def __call__(self, code, request: EditRequest, scan=None, hold_others: bool | None = None,
-                 stitch_head: bool = True, local: bool | None = None) -> EditResult:
+                 stitch_head: bool | None = None, local: bool | None = None) -> EditResult:
         """Edit ``code`` (103,); ``scan`` (23752, 3): the fitted scan for delta manipulation.
 
-        ``hold_others``: ``True`` keeps every measurement not asked for at its value, ``False``
-        none; ``None`` (auto): the lengths not asked for always (bones do not change with
-        another bone), the girths not asked for unless a girth is asked for (girths of one
-        torso move together: a 5 cm smaller waist with the abdomen held is not a body), and
-        nothing when free latents are set.
+        Every value of ``request`` must lie in the model's ranges
+        (:meth:`~tailorme.shape.card.ModelCard.check_request`: changes within +-4 population
+        SD, targets within the mean +-4 SD, free latents within +-5 SD of their entry).
 
-        ``local`` (default: the editor's): the change is confined to the region of the edited
+        ``hold_others`` (default: the config's ``hold``): ``True`` (``"all"``) keeps every
+        measurement not asked for at its value, ``False`` (``"none"``) none; ``None``
+        (``"auto"``): the lengths not asked for always (bones do not change with another
+        bone), the girths not asked for unless a girth is asked for (girths of one torso move
+        together: a 5 cm smaller waist with the abdomen held is not a body), and nothing when
+        free latents are set.
+
+        ``local`` (default: the config's): the change is confined to the region of the edited
         measurements (:func:`region_weights`; arms, torso); edits with a global measurement
-        (torso or leg length) or free latents are never confined."""
+        (torso or leg length) or free latents are never confined. ``stitch_head`` (default:
+        the config's) stitches the scan's head back."""
         t0 = time.perf_counter()
-        model, names = self.model, self.model.measurements
+        cfg, model, names = self.config, self.model, self.model.measurements
         code = np.asarray(code, dtype=np.float64).reshape(-1)
         if code.shape != (model.n_code,) or not np.isfinite(code).all():
             raise InvalidInputError(f"code must hold {model.n_code} finite values")
-        for name in request.names():
-            model.slot(name)  # unknown names fail here, before any work
-        both = set(request.changes) & set(request.targets)
-        if both:
-            raise InvalidInputError(f"{', '.join(sorted(both))}: give a change or a target, "
-                                    "not both")
+        model.card.check_request(request)  # names and ranges, before any work
         if scan is not None:
             scan = check_points("scan skin", scan, N_SKIN)
+        if hold_others is None and cfg.hold != "auto":
+            hold_others = cfg.hold == "all"
+        stitch_head = cfg.stitch_head if stitch_head is None else stitch_head
         base = model.decode(code).double().cpu().numpy()[0]
-        local = self.local if local is None else local
-        weights = (region_weights(self.template, request.names())
+        local = cfg.local if local is None else local
+        weights = (region_weights(self.template, request.names(), cfg.falloff)
                    if local and not request.latents else None)
         new = code.copy()
         for idx, v in request.latents.items():
-            idx = int(idx)
-            if not 0 <= idx < model.n_code:
-                raise InvalidInputError(f"latent index {idx} out of range 0..{model.n_code - 1}")
-            new[idx] = float(v)
+            new[int(idx)] = float(v)
         # the output at z~ itself is g(z~), or the scan (the delta is 0): no decode needed
         w0 = base[None, :N_WRAP]
         s0 = (base[N_WRAP:] if scan is None else scan)[None]
@@ -240,17 +302,18 @@ class Editor:
         goal = before.copy()
         requested = {}
         for k, v in request.changes.items():
-            goal[names.index(k)] = before[names.index(k)] + _check_value(k, v, False)
+            goal[names.index(k)] = before[names.index(k)] + float(v)
             requested[k] = goal[names.index(k)]
         for k, v in request.targets.items():
-            goal[names.index(k)] = _check_value(k, v, True)
+            goal[names.index(k)] = float(v)
             requested[k] = goal[names.index(k)]
         asked = [names.index(k) for k in requested]
         solve = asked + self._held(request, hold_others)
-        it = 0
+        it, stopped = 0, "none"
         if solve:
             start = None if request.latents else before  # measured at the solve's start
-            new, it = self._solve(new, goal, start, solve, len(asked), scan, base, weights)
+            new, it, stopped = self._solve(new, goal, start, solve, len(asked), scan, base,
+                                           weights)
         w, s = self.outputs(new, scan, base, weights)
         after = self.measure(w, s)[0]
         skin = s[0]
@@ -259,18 +322,19 @@ class Editor:
         return EditResult(new, Layers(w[0], skin), dict(zip(names, before.tolist())),
                           dict(zip(names, after.tolist())),
                           {k: float(v) for k, v in requested.items()}, it,
-                          time.perf_counter() - t0)
+                          time.perf_counter() - t0, stopped)
 
     def _held(self, request: EditRequest, hold_others) -> list[int]:
         """Indices of the measurements kept at their values (see :meth:`__call__`)."""
-        names, n_skel = self.model.measurements, self.model.net.config.n_skel_meas
-        asked = set(request.names())
+        layout = self.model.layout
+        names, asked = layout.measurements, set(request.names())
         free = [i for i, k in enumerate(names) if k not in asked]
         if hold_others is None:  # auto
             if request.latents:
                 return []
-            girth_asked = any(names.index(k) >= n_skel for k in asked)
-            return [i for i in free if i < n_skel or not girth_asked]
+            girth_asked = any(not layout.is_skeleton_measurement(k) for k in asked)
+            return [i for i in free
+                    if layout.is_skeleton_measurement(names[i]) or not girth_asked]
         return free if hold_others else []
 
     def directions(self) -> np.ndarray:
@@ -282,16 +346,13 @@ class Editor:
         entry], so the free latents move with the measurement as they do across the
         population; the other part of the code is never touched.
         """
-        model, names = self.model, self.model.measurements
-        sl = model.layout.slices
-        skel = np.r_[sl["z_skel"], sl["m_skel"]]
-        soft = np.r_[sl["z_soft"], sl["m_soft"]]
+        model, layout = self.model, self.model.layout
         _, cov = model.latent_gaussian()
-        d = np.zeros((len(names), model.n_code))
-        for k, name in enumerate(names):
-            j = model.slot(name)
-            if self.direction == "conditional":
-                part = skel if j in skel else soft
+        d = np.zeros((len(layout.measurements), model.n_code))
+        for k, name in enumerate(layout.measurements):
+            j = layout.slot(name)
+            if self.config.direction == "conditional":
+                part = layout.part(layout.part_of(j))
                 d[k, part] = cov[part, j] / cov[j, j]
             d[k, j] = 1.0
         return d
@@ -301,17 +362,19 @@ class Editor:
         measurements ``solve`` (the first ``n_asked`` requested, the rest held). Held rows
         weigh half, need only ``hold_tol`` and their residuals are compressed beyond
         ``hold_cap`` (``c asinh(r / c)``): the level of a protrusion girth (abdomen) can jump
-        between two bumps of a profile, and such a jump must not steer the requested ones."""
-        model, names = self.model, self.model.measurements
+        between two bumps of a profile, and such a jump must not steer the requested ones.
+        Returns the code, the iteration count and what stopped the solve."""
+        cfg, model, names = self.config, self.model, self.model.measurements
+        t_end = time.perf_counter() + cfg.max_seconds
         D = self.directions()[solve]                       # (k, 103)
         std = np.array([model.measurement_std(names[i]) for i in solve])
         k = len(solve)
 
         row_w = np.where(np.arange(len(solve)) < n_asked, 1.0, 0.5)
-        tols = np.where(np.arange(len(solve)) < n_asked, self.tol, self.hold_tol) * row_w
+        tols = np.where(np.arange(len(solve)) < n_asked, cfg.tol, cfg.hold_tol) * row_w
 
         held = np.arange(len(solve)) >= n_asked
-        c = self.hold_cap
+        c = cfg.hold_cap
 
         def evaluate(us):  # (n, k) coefficients -> (n, k) weighted residuals
             w, s = self.outputs(code[None] + us @ D, scan, base, weights)
@@ -320,8 +383,8 @@ class Editor:
             return np.where(held, c * np.arcsinh(r / c), r) * row_w
 
         def jacobian(u, r0):
-            r = evaluate(u[None] + self.fd_step * np.eye(k))
-            return (r - r0).T / self.fd_step          # d measurement / d coefficient
+            r = evaluate(u[None] + cfg.fd_step * np.eye(k))
+            return (r - r0).T / cfg.fd_step           # d measurement / d coefficient
 
         # first guess: the z-score moves by the requested change over the training SD
         if before is None:
@@ -330,15 +393,19 @@ class Editor:
             u = (goal[solve] - before[solve]) / std
         r = evaluate(u[None])[0]
         J, fresh, mu, it = jacobian(u, r), True, 1e-3, 1
-        while np.any(np.abs(r) >= tols) and it < self.max_iter:
+        stopped = "met"
+        while np.any(np.abs(r) >= tols):
+            if it >= cfg.max_iter or time.perf_counter() > t_end:
+                stopped = "iterations" if it >= cfg.max_iter else "seconds"
+                break
             it += 1
             # Levenberg-Marquardt step: damping mu relative to the mean curvature of J^T J
             jtj = J.T @ J
             lam = mu * max(float(np.trace(jtj)) / k, 1e-12)
             step = np.linalg.solve(jtj + lam * np.eye(k), -J.T @ r)
             n = np.linalg.norm(step)
-            if n > self.max_step:
-                step *= self.max_step / n
+            if n > cfg.max_step:
+                step *= cfg.max_step / n
             r_new = evaluate((u + step)[None])[0]
             if np.linalg.norm(r_new) < np.linalg.norm(r):
                 # accept; Broyden's rank-one update of J along the step
@@ -348,7 +415,7 @@ class Editor:
                 J, fresh = jacobian(u, r), True
             else:
                 mu *= 10.0
-        return code + u @ D, it
+        return code + u @ D, it, stopped
 
 
 def leg_skin_vertices(template, fraction: float = 0.45) -> np.ndarray:
@@ -358,9 +425,3 @@ def leg_skin_vertices(template, fraction: float = 0.45) -> np.ndarray:
     y = template.mean_skin[:, 1]
     low = y - y.min() < fraction * (y.max() - y.min())
     return np.flatnonzero(low & ~template.excluded_mask)
-
-
-def parse_request(changes: dict | None = None, targets: dict | None = None,
-                  latents: dict | None = None) -> EditRequest:
-    """An :class:`EditRequest` from plain dicts (values as floats)."""
-    return EditRequest(dict(changes or {}), dict(targets or {}), dict(latents or {}))

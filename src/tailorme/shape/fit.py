@@ -1,11 +1,11 @@
-"""Fitting the latent code to a skin and inferring its skeleton wrap (paper section 6.4).
+"""Fitting the latent code to a skin and inferring its skeleton wrap (paper section 6.5).
 
 :class:`Fitter` (built once per model, applied to any number of skins, batched) minimises the L1
 skin error ``mean |g_skin(z) - X|`` of the decoded sample over the 103-entry code z:
 
-* ``method="paper"``: the paper's procedure as the reference viewer runs it (reference-viewer.md
-  3.5): z0 = 0, Adam lr 0.075, betas (0.5, 0.5), coupled weight decay 7.5e-5, at most 100
-  steps, stop before a step that would follow a relative degradation > 10 %, stop after a step
+* ``method="paper"``: the paper's procedure (section 6.5: Adam, weight decay 7.5e-5) with the
+  settings and stopping rule of the authors' viewer: z0 = 0, Adam lr 0.075, betas (0.5, 0.5),
+  coupled weight decay 7.5e-5, at most 100 steps, stop before a step that would follow a relative degradation > 10 %, stop after a step
   whose relative improvement is < 0.15 %; the returned code is one step past the last
   evaluated one (as the viewer returns it). Batched rows stop independently.
 * ``method="fast"`` (ours): an amortised start by the trained encoder followed by a few
@@ -17,8 +17,11 @@ skin error ``mean |g_skin(z) - X|`` of the decoded sample over the 103-entry cod
   population this gave a skin / wrap MAE of 4.3 / 3.6 mm against 5.0 / 4.5 mm for the paper's
   procedure (early model; see ``bench/fit_edit.py`` for the shipped one).
 
+Both are bounded: ``max_steps`` / ``refine_steps`` optimiser steps and ``max_seconds`` of wall
+time (:attr:`FitResult.stopped` says when a bound, not the stopping rule, ended a fit).
+
 The result (:class:`FitResult`) holds the code, the decoded layers g(z) (the inferred skeleton
-wrap is ``layers[b].wrap``), the skin MAE (Eq. 6, mm), the step count and the time.
+wrap is ``layers[b].wrap``), the skin MAE (Eq. 10, mm), the step count and the time.
 """
 
 from __future__ import annotations
@@ -39,7 +42,8 @@ METHODS = ("fast", "paper")
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Settings of :class:`Fitter`; the Adam values are the reference viewer's (section 3.5)."""
+    """Settings of :class:`Fitter`; the Adam values are the authors' viewer's. ``max_seconds``
+    bounds the optimisation's wall time (the encoder passes included)."""
 
     method: str = "fast"
     lr: float = 0.075
@@ -52,11 +56,17 @@ class FitConfig:
     refine_steps: int = 10
     refine_lr: float = 0.075
     refine_betas: tuple[float, float] = (0.5, 0.5)
+    max_seconds: float = 300.0
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise InvalidInputError(f"unknown fit method {self.method!r} (use "
                                     f"{' or '.join(METHODS)})")
+        for name in ("max_steps", "refine_steps", "encoder_passes"):
+            if not 0 <= getattr(self, name) <= 10_000:
+                raise InvalidInputError(f"FitConfig.{name} must be within 0 .. 10000")
+        if not self.max_seconds > 0:
+            raise InvalidInputError("FitConfig.max_seconds must be positive")
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,18 +76,21 @@ class FitResult:
     code: np.ndarray
     layers: list[Layers]
     target: np.ndarray
-    skin_mae_mm: np.ndarray   # (B,) Eq. 6 on the skin
+    skin_mae_mm: np.ndarray   # (B,) Eq. 10 on the skin
     steps: np.ndarray         # (B,) optimiser steps taken
     seconds: float
     method: str
     history: list = field(default_factory=list)  # mean loss (mm) per step
+    #: ``None`` when the fit's own rule ended it; ``"steps"`` (the paper method's
+    #: ``max_steps`` reached with rows still improving) or ``"seconds"`` (``max_seconds``)
+    stopped: str | None = None
 
     def __len__(self) -> int:
         return len(self.code)
 
 
 def skin_mae_mm(decoded_skin: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(B,) mean absolute coordinate error (Eq. 6) in mm between (B, 23752, 3) skins."""
+    """(B,) mean absolute coordinate error (Eq. 10) in mm between (B, 23752, 3) skins."""
     return 1000.0 * np.abs(np.asarray(decoded_skin) - np.asarray(target)).mean(axis=(1, 2))
 
 
@@ -122,36 +135,38 @@ class Fitter:
     def __call__(self, skins, progress=None) -> FitResult:
         """Fit (B, 23752, 3) (or one (23752, 3)) skins in metres."""
         target = _targets(skins)
-        t0 = time.perf_counter()
-        if self.config.method == "paper":
+        cfg, t0 = self.config, time.perf_counter()
+        deadline = t0 + cfg.max_seconds
+        if cfg.method == "paper":
             z0 = np.zeros((len(target), self.model.n_code))
-            code, steps, hist = self._adam(z0, target, self.config.lr, self.config.betas,
-                                           self.config.max_steps, viewer=True, progress=progress)
+            code, steps, hist, stopped = self._adam(z0, target, cfg.lr, cfg.betas, cfg.max_steps,
+                                                    True, deadline, progress)
         else:
             z0 = self.amortised_start(target)
-            code, steps, hist = self._adam(z0, target, self.config.refine_lr, self.config.refine_betas,
-                                           self.config.refine_steps, viewer=False,
-                                           progress=progress)
+            code, steps, hist, stopped = self._adam(z0, target, cfg.refine_lr, cfg.refine_betas,
+                                                    cfg.refine_steps, False, deadline, progress)
         x = self.model.decode(code).double().cpu().numpy()
         layers = [Layers.from_sample(s) for s in x]
         return FitResult(code, layers, target, skin_mae_mm(x[:, N_WRAP:], target), steps,
-                         time.perf_counter() - t0, self.config.method, hist)
+                         time.perf_counter() - t0, cfg.method, hist, stopped)
 
     def amortised_start(self, target: np.ndarray) -> np.ndarray:
         """(B, 103) encoder codes of the skins (with guessed, then decoded, wraps)."""
         from ..core.measure import measure_batch
 
-        t, names = self.template, self.model.measurements
+        t, layout = self.template, self.model.layout
         girths = measure_batch(skins=target, template=t)  # exact: measured on the scans
         wraps = np.stack([self.guess_wrap(s) for s in target])
         for _ in range(max(1, self.config.encoder_passes)):
-            m = {**measure_batch(wraps=wraps, template=t), **girths}
-            meas = np.stack([np.asarray(m[k], dtype=np.float64) for k in names], axis=1)
+            meas = layout.measurement_matrix({**measure_batch(wraps=wraps, template=t), **girths})
             code = self.model.encode(np.concatenate([wraps, target], axis=1), meas)
             wraps = self.model.decode(code).double().cpu().numpy()[:, :N_WRAP]
         return code
 
-    def _adam(self, z0, target, lr, betas, max_steps, viewer: bool, progress=None):
+    def _adam(self, z0, target, lr, betas, max_steps, viewer: bool, deadline: float,
+              progress=None):
+        """Adam on the codes; returns (codes, steps per row, loss history, what stopped it:
+        ``None`` for the stopping rule, ``"steps"`` or ``"seconds"`` for a bound)."""
         cfg, dev = self.config, self.model.device
         z = torch.tensor(z0, dtype=torch.float32, device=dev, requires_grad=True)
         tgt = torch.as_tensor(target, dtype=torch.float32, device=dev)
@@ -167,7 +182,11 @@ class Fitter:
             rows = torch.as_tensor(mask, device=dev)
             dst[rows] = z.detach()[rows]
 
+        stopped = None
         for it in range(max_steps + (0 if viewer else 1)):
+            if it and time.perf_counter() > deadline:
+                stopped = "seconds"
+                break
             x = self.model.decode(z, grad=True)
             per = (x[:, N_WRAP:] - tgt).abs().mean(dim=(1, 2))
             loss = per.detach().double().cpu().numpy()
@@ -197,6 +216,8 @@ class Fitter:
                 if not active.any():
                     break
         if viewer:
+            if stopped is None and active.any():
+                stopped = "steps"
             take(final, active)
-            return final.double().cpu().numpy(), steps, hist
-        return best_code.double().cpu().numpy(), steps, hist
+            return final.double().cpu().numpy(), steps, hist, stopped
+        return best_code.double().cpu().numpy(), steps, hist, stopped

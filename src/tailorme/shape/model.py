@@ -15,39 +15,28 @@ editing and sampling need:
   training split and its Cartesian product and stored in the shipped file
   (``latent.mean`` (103,), ``latent.cov`` (103, 103)).
 
-:func:`ship` turns a training checkpoint into a shipped one (``python -m tailorme.shape.model
-CKPT --population DIR --out FILE``).
+:func:`ship` turns a training checkpoint into a shipped one (``tailorme ship``).
+What a code entry means (parts, measurement slots) is :attr:`TailorMe.layout`
+(:class:`~tailorme.learn.latent.LatentLayout`); the ranges a request must stay within are
+:attr:`TailorMe.card` (:class:`~tailorme.shape.card.ModelCard`).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..learn.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
-from ..errors import InvalidInputError, TailorMeError
+from ..learn.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from ..learn.latent import LatentLayout
+from ..errors import InvalidInputError
 from ..core.layers import Layers
+from ..core.sex import Sex
 from ..core.template import N_SAMPLE, N_WRAP, Template, load_template
-
-WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
-SEXES = ("female", "male")
-
-
-def shipped_weights(sex: str) -> Path:
-    """Path of the shipped model of ``sex`` (``tailorme/weights/<sex>.safetensors``)."""
-    if sex not in SEXES:
-        raise InvalidInputError(f"unknown sex {sex!r} (use female or male)")
-    path = WEIGHTS_DIR / f"{sex}.safetensors"
-    if not path.is_file():
-        raise CheckpointError(f"no shipped {sex} model at {path} (reinstall tailorme, or pass "
-                              "a checkpoint made by `tailorme train`)")
-    return path
+from .card import ModelCard, model_path
 
 
 def _as_code(code, n: int, device) -> torch.Tensor:
@@ -73,8 +62,7 @@ class TailorMe:
              device: str = "cpu") -> "TailorMe":
         """``"female"`` / ``"male"``: the shipped weights; otherwise a checkpoint path."""
         template = template or load_template()
-        path = shipped_weights(str(model)) if str(model) in SEXES else Path(model)
-        return cls(template, load_checkpoint(path, template, device=device))
+        return cls(template, load_checkpoint(model_path(model), template, device=device))
 
     # properties ---------------------------------------------------------------------------
     @property
@@ -86,20 +74,30 @@ class TailorMe:
         return next(self.net.parameters()).device
 
     @property
-    def sex(self) -> str:
-        return self.checkpoint.sex or "female"
+    def sex(self) -> Sex:
+        return Sex.parse(self.checkpoint.sex or "female")
 
     @property
-    def layout(self):
+    def layout(self) -> LatentLayout:
+        """What each code entry means: parts, measurement names and slots."""
         return self.net.layout
 
     @property
     def n_code(self) -> int:
-        return self.net.config.n_code
+        return self.layout.size
 
     @property
     def measurements(self) -> tuple[str, ...]:
-        return tuple(self.net.config.measurements)
+        return self.layout.measurements
+
+    @cached_property
+    def card(self) -> ModelCard:
+        """Names, statistics and the allowed ranges of requests (the loaded values)."""
+        mean, cov = self.latent_gaussian()
+        return ModelCard(None, self.sex, self.measurements,
+                         self.net.m_mean.double().cpu().numpy(),
+                         self.net.m_std.double().cpu().numpy(),
+                         mean, np.sqrt(np.clip(np.diag(cov), 0.0, None)))
 
     def to(self, device: str) -> "TailorMe":
         """The same model on ``device``."""
@@ -109,16 +107,10 @@ class TailorMe:
     # measurement entries ------------------------------------------------------------------
     def slot(self, name: str) -> int:
         """Index in the code of measurement ``name``'s injected z-score."""
-        names = self.measurements
-        if name not in names:
-            raise InvalidInputError(f"unknown measurement {name!r} (known: {', '.join(names)})")
-        k, s, n_skel = names.index(name), self.layout.slices, self.net.config.n_skel_meas
-        return (s["m_skel"].start + k) if k < n_skel else (s["m_soft"].start + k - n_skel)
+        return self.layout.slot(name)
 
     def _index(self, name: str) -> int:
-        """Position of ``name`` in :attr:`measurements` (unknown names fail as in :meth:`slot`)."""
-        self.slot(name)
-        return self.measurements.index(name)
+        return self.layout.index(name)
 
     def zscore(self, name: str, value_m) -> np.ndarray:
         """z-score of measurement ``name`` (metres) as the code holds it."""
@@ -150,7 +142,7 @@ class TailorMe:
     def encode(self, samples, measurements=None, batch: int = 8) -> np.ndarray:
         """(B, 103) codes of (B, 37143, 3) samples (or a list of Layers); measurements (B, 7)
         metres, measured here when not given."""
-        from ..learn.data import measurement_matrix
+        from ..learn.data import measure_samples
 
         if isinstance(samples, Layers):
             samples = [samples]
@@ -159,7 +151,7 @@ class TailorMe:
         x = np.asarray(samples, dtype=np.float64)
         if x.ndim != 3 or x.shape[1:] != (N_SAMPLE, 3):
             raise InvalidInputError(f"samples must be (B, {N_SAMPLE}, 3), got {x.shape}")
-        m = (measurement_matrix(x[:, :N_WRAP], x[:, N_WRAP:], self.template)
+        m = (measure_samples(x[:, :N_WRAP], x[:, N_WRAP:], self.template)
              if measurements is None else np.asarray(measurements, dtype=np.float64))
         out = []
         for s in range(0, len(x), batch):
@@ -184,11 +176,8 @@ class TailorMe:
             raise InvalidInputError(f"number of samples must be at least 1, got {n}")
         mean, cov = self.latent_gaussian()
         rng = np.random.default_rng(seed)
-        s = self.layout.slices
-        skel = np.r_[s["z_skel"], s["m_skel"]]
-        soft = np.r_[s["z_soft"], s["m_soft"]]
         out = np.tile(mean, (n, 1))
-        for part in (skel, soft):
+        for part in (self.layout.part("skeleton"), self.layout.part("soft")):
             c = cov[np.ix_(part, part)]
             w, v = np.linalg.eigh(0.5 * (c + c.T))
             root = v * np.sqrt(np.clip(w, 0.0, None))
@@ -239,29 +228,3 @@ def ship(checkpoint_path, population, out_path, template: Template | None = None
                            provenance=ck.provenance, extra=extra,
                            tensors={"latent.mean": torch.from_numpy(mean).float(),
                                     "latent.cov": torch.from_numpy(cov).float()})
-
-
-def main(argv: list[str] | None = None) -> int:
-    from ..population.subjects import load_folder
-
-    p = argparse.ArgumentParser(prog="python -m tailorme.shape.model",
-                                description="Ship a trained checkpoint with its latent Gaussian")
-    p.add_argument("checkpoint")
-    p.add_argument("--population", required=True)
-    p.add_argument("--out", required=True)
-    p.add_argument("--eval-json", help="evaluation JSON to embed")
-    a = p.parse_args(argv)
-    try:
-        template = load_template()
-        sex = load_checkpoint(a.checkpoint, template).sex
-        pop, _ = load_folder(a.population, template, sex=sex)
-        ev = json.loads(Path(a.eval_json).read_text()) if a.eval_json else None
-        print(ship(a.checkpoint, pop, a.out, template, ev))
-    except TailorMeError as exc:
-        print(f"tailorme: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

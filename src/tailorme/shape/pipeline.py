@@ -1,4 +1,4 @@
-"""From a scan to edited, intersection-free layers (paper sections 5 and 6.4).
+"""From a scan to edited, intersection-free layers (paper sections 5 and 6.5).
 
 :class:`Pipeline` holds one model with its fitter, editor and post-processor, all built once,
 and runs the three jobs users come for:
@@ -6,28 +6,76 @@ and runs the three jobs users come for:
 * :meth:`Pipeline.fit`: fit a skin, infer its skeleton wrap, post-process (wrap resolved
   beneath the scan, which stays as it is apart from face symmetry and smoothing);
 * :meth:`Pipeline.edit`: fit, then change measurements / latents by delta manipulation
-  X' = X + g(z) - g(z~) with the scan's head stitched back, then post-process. A soft-tissue-
-  only edit keeps the skeleton and resolves the *skin* (symmetric mode); any skeleton change
-  resolves the wrap;
-* :meth:`Pipeline.sample`: new people drawn from the latent distribution, post-processed.
+  X' = X + g(z) - g(z~) (Eq. 11) with the scan's head stitched back, then post-process. A
+  soft-tissue-only edit keeps the skeleton and resolves the *skin* (symmetric mode); any
+  skeleton change resolves the wrap;
+* :meth:`Pipeline.samples`: new people drawn from the latent distribution, post-processed,
+  one at a time (memory does not grow with their number).
 
-Each returns :class:`Outcome` objects whose :meth:`Outcome.summary` is the JSON the CLI
-writes (``skin_mae_mm``, ``latent``, ``measurements_before``, ``measurements_after``,
-``intersections``, ``seconds``, ...).
+Each gives :class:`Outcome` objects whose :meth:`Outcome.summary` is the JSON the CLI writes
+(``skin_mae_mm``, ``fit_error_mm`` per region, ``latent``, ``measurements_before``,
+``measurements_after``, ``intersections``, ``quality``, ``seconds``, ...).
+
+Quality gate (:func:`quality`): a fit whose mean skin error outside E exceeds
+:data:`MAX_FIT_ERROR_MM` (10 mm), or a body that post-processing leaves with a skin/wrap
+crossing or a wrap vertex outside the skin, does not pass.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import numpy as np
 
-from .edit import Editor, EditRequest
+from .edit import EditConfig, Editor, EditRequest, body_regions
 from .fit import FitConfig, Fitter
 from ..core.layers import Layers
 from ..core.measure import measure
 from .post import PostConfig, PostProcessor, PostResult
+
+#: Mean skin error outside E (mm, Eq. 10 over those vertices) above which a fit is poor.
+MAX_FIT_ERROR_MM = 10.0
+#: Codes drawn at a time by :meth:`Pipeline.samples`; the first block is exactly
+#: ``model.sample(min(n, block), seed)``.
+SAMPLE_BLOCK = 256
+
+
+def fit_errors_mm(decoded_skin: np.ndarray, scan: np.ndarray, template) -> dict[str, float]:
+    """Mean absolute coordinate error (Eq. 10), mm, between the decoded (23752, 3) skin and
+    the scan: over all vertices (``"all"``), outside E (``"outside_e"``) and per body region
+    outside E (``"torso"``, ``"arms"``, ``"legs"``, :func:`~tailorme.shape.edit.body_regions`)."""
+    err = 1000.0 * np.abs(np.asarray(decoded_skin) - np.asarray(scan)).mean(axis=1)
+    out = {"all": float(err.mean()), "outside_e": float(err[~template.excluded_mask].mean())}
+    out.update({k: float(err[v].mean()) for k, v in body_regions(template).items()})
+    return out
+
+
+def quality(post: PostResult, fit_errors: dict | None = None,
+            max_fit_error_mm: float = MAX_FIT_ERROR_MM) -> dict:
+    """``{"thresholds", "figures", "passed", "problems"}`` of one body: no skin/wrap crossing,
+    no wrap vertex outside the skin, and (for fits) the mean skin error outside E at most
+    ``max_fit_error_mm``. ``problems`` are one-line sentences with the figures."""
+    figures = {"intersections": int(post.intersections),
+               "wrap_vertices_outside_skin": int(post.wrap_outside)}
+    thresholds = {"intersections": 0, "wrap_vertices_outside_skin": 0}
+    problems = []
+    if fit_errors is not None:
+        figures["fit_error_outside_e_mm"] = float(fit_errors["outside_e"])
+        thresholds["fit_error_outside_e_mm"] = float(max_fit_error_mm)
+        if not fit_errors["outside_e"] <= max_fit_error_mm:
+            problems.append(f"mean skin error outside E {fit_errors['outside_e']:.1f} mm exceeds "
+                            f"{max_fit_error_mm:g} mm: the scan is far from what the model can "
+                            "represent")
+    if post.intersections:
+        problems.append(f"{post.intersections} skin/wrap triangle pairs still cross after "
+                        "post-processing")
+    if post.wrap_outside:
+        problems.append(f"{post.wrap_outside} wrap vertices lie outside the skin after "
+                        "post-processing")
+    return {"thresholds": thresholds, "figures": figures, "passed": not problems,
+            "problems": problems}
 
 
 @dataclass(frozen=True, eq=False)
@@ -38,92 +86,149 @@ class Outcome:
     code: np.ndarray
     before: dict                      # measurements (m) of the input / fit
     after: dict                       # measurements (m) of the output layers
-    skin_mae_mm: float | None = None  # fit error (Eq. 6) against the scan
+    skin_mae_mm: float | None = None  # fit error (Eq. 10) against the scan
     edit_errors_mm: dict = field(default_factory=dict)
     seconds: dict = field(default_factory=dict)
+    fit_errors_mm: dict | None = None  # fit_errors_mm(): all, outside_e, torso, arms, legs
+    notes: tuple[str, ...] = ()        # bounds that ended a step (fit / edit), one line each
 
     @property
     def layers(self) -> Layers:
         return self.post.layers
 
+    @property
+    def quality(self) -> dict:
+        return quality(self.post, self.fit_errors_mm)
+
     def summary(self) -> dict:
         """JSON-ready summary (metres for measurements, mm for errors)."""
         return {
-            "skin_mae_mm": self.skin_mae_mm, "latent": [float(v) for v in self.code],
+            "skin_mae_mm": self.skin_mae_mm, "fit_error_mm": self.fit_errors_mm,
+            "latent": [float(v) for v in self.code],
             "measurements_before": self.before, "measurements_after": self.after,
             "edit_errors_mm": self.edit_errors_mm, "intersections": int(self.post.intersections),
             "wrap_vertices_outside_skin": int(self.post.wrap_outside),
+            "quality": self.quality, "notes": list(self.notes),
             "seconds": float(sum(self.seconds.values())),
             "seconds_by_step": {k: float(v) for k, v in self.seconds.items()},
             "post_seconds_by_step": {k: float(v) for k, v in self.post.seconds.items()},
         }
 
 
+def _fit_notes(res, config: FitConfig) -> list[str]:
+    if res.stopped == "steps":
+        return [f"the fit stopped at its bound of {config.max_steps} steps"]
+    if res.stopped == "seconds":
+        return [f"the fit stopped at its bound of {config.max_seconds:g} s"]
+    return []
+
+
 class Pipeline:
-    """Fit / edit / sample with one :class:`~tailorme.shape.model.TailorMe` model."""
+    """Fit / edit / sample with one :class:`~tailorme.shape.model.TailorMe` model.
+
+    ``progress`` (optional, every job): called with the name of each step as it starts
+    (``"fit"``, ``"edit"``, ``"post"``)."""
 
     def __init__(self, model, fit_config: FitConfig | None = None,
-                 post_config: PostConfig | None = None):
+                 post_config: PostConfig | None = None, edit_config: EditConfig | None = None):
         self.model = model
         self.fitter = Fitter(model, fit_config)
-        self.editor = Editor(model)
+        self.editor = Editor(model, edit_config)
         self.post = PostProcessor(model.template, model.sex, post_config)
 
     @property
     def template(self):
         return self.model.template
 
+    @property
+    def fit_config(self) -> FitConfig:
+        return self.fitter.config
+
+    @property
+    def edit_config(self) -> EditConfig:
+        return self.editor.config
+
+    @property
+    def post_config(self) -> PostConfig:
+        return self.post.config
+
     def warm(self) -> "Pipeline":
         self.post.warm()
         _ = self.editor.stitcher
         return self
 
-    def fit(self, skin: np.ndarray) -> Outcome:
+    def fit(self, skin: np.ndarray, progress=None) -> Outcome:
         """Fit one scan (23752, 3) m; the output skin is the scan, post-processed."""
+        say = progress or (lambda step: None)
         t0 = time.perf_counter()
+        say("fit")
         res = self.fitter(skin)
         t1 = time.perf_counter()
         body = Layers(res.layers[0].wrap, res.target[0])
+        say("post")
         post = self.post(body, scan=res.target[0], resolve="wrap")
         t2 = time.perf_counter()
         before = measure(body, self.template)
+        errors = fit_errors_mm(res.layers[0].skin, res.target[0], self.template)
         return Outcome(post, res.code[0], before, measure(post.layers, self.template),
-                       float(res.skin_mae_mm[0]), seconds={"fit": t1 - t0, "post": t2 - t1})
+                       float(res.skin_mae_mm[0]), seconds={"fit": t1 - t0, "post": t2 - t1},
+                       fit_errors_mm=errors, notes=tuple(_fit_notes(res, self.fit_config)))
 
-    def edit(self, skin: np.ndarray, request: EditRequest) -> Outcome:
+    def edit(self, skin: np.ndarray, request: EditRequest, progress=None) -> Outcome:
         """Fit ``skin``, apply ``request`` by delta manipulation, post-process."""
+        say = progress or (lambda step: None)
+        self.model.card.check_request(request)  # before the fit, not after it
         t0 = time.perf_counter()
+        say("fit")
         res = self.fitter(skin)
         t1 = time.perf_counter()
+        say("edit")
         ed = self.editor(res.code[0], request, scan=res.target[0], stitch_head=False)
         t2 = time.perf_counter()
+        say("post")
         post = self.post(ed.layers, scan=res.target[0], resolve=self._side(request))
         t3 = time.perf_counter()
+        notes = _fit_notes(res, self.fit_config)
+        if ed.stopped in ("iterations", "seconds"):
+            bound = (f"{self.edit_config.max_iter} iterations" if ed.stopped == "iterations"
+                     else f"{self.edit_config.max_seconds:g} s")
+            worst = max(ed.errors_mm.items(), key=lambda kv: abs(kv[1]), default=None)
+            off = f" ({worst[0]} off by {worst[1]:+.1f} mm)" if worst else ""
+            notes.append(f"the edit stopped at its bound of {bound}{off}")
+        errors = fit_errors_mm(res.layers[0].skin, res.target[0], self.template)
         return Outcome(post, ed.code, ed.before, measure(post.layers, self.template),
                        float(res.skin_mae_mm[0]), ed.errors_mm,
-                       {"fit": t1 - t0, "edit": t2 - t1, "post": t3 - t2})
+                       {"fit": t1 - t0, "edit": t2 - t1, "post": t3 - t2}, errors, tuple(notes))
 
     def _side(self, request: EditRequest) -> str:
         """Soft tissue only -> keep the wrap, move the skin; else move the wrap."""
-        skel_names = self.model.measurements[:self.model.net.config.n_skel_meas]
-        s = self.model.layout.slices
-        skel_latent = any(s["z_skel"].start <= int(i) < s["m_skel"].stop for i in request.latents)
-        skel = skel_latent or any(k in skel_names for k in request.names())
+        layout = self.model.layout
+        skel = (any(layout.part_of(int(i)) == "skeleton" for i in request.latents)
+                or any(layout.is_skeleton_measurement(k) for k in request.names()))
         return "wrap" if skel else "skin"
 
-    def sample(self, n: int, seed: int = 0, scale: float = 1.0, progress=None) -> list[Outcome]:
-        """``n`` new people from the latent distribution, decoded and post-processed."""
-        codes = self.model.sample(n, seed, scale)
-        out = []
-        for i, code in enumerate(codes):
-            t0 = time.perf_counter()
-            body = self.model.decode_layers(code[None])[0]
-            t1 = time.perf_counter()
-            post = self.post(body, resolve="wrap")
-            t2 = time.perf_counter()
-            m = measure(post.layers, self.template)
-            out.append(Outcome(post, code, measure(body, self.template), m,
-                               seconds={"decode": t1 - t0, "post": t2 - t1}))
-            if progress is not None:
-                progress(i + 1, n)
-        return out
+    def samples(self, n: int, seed: int = 0, scale: float = 1.0,
+                progress=None) -> Iterator[Outcome]:
+        """``n`` new people from the latent distribution, decoded and post-processed, one at
+        a time. Codes are drawn in blocks of :data:`SAMPLE_BLOCK` (block b > 0 from the seed
+        ``(seed, b)``), so memory does not grow with ``n``."""
+        say = progress or (lambda step: None)
+        for start in range(0, n, SAMPLE_BLOCK):
+            b = start // SAMPLE_BLOCK
+            codes = self.model.sample(min(SAMPLE_BLOCK, n - start),
+                                      seed if b == 0 else [seed, b], scale)
+            for code in codes:
+                say("decode")
+                t0 = time.perf_counter()
+                body = self.model.decode_layers(code[None])[0]
+                t1 = time.perf_counter()
+                say("post")
+                post = self.post(body, resolve="wrap")
+                t2 = time.perf_counter()
+                yield Outcome(post, code, measure(body, self.template),
+                              measure(post.layers, self.template),
+                              seconds={"decode": t1 - t0, "post": t2 - t1})
+
+    def sample(self, n: int, seed: int = 0, scale: float = 1.0) -> list[Outcome]:
+        """:meth:`samples` as a list (holds every body: use :meth:`samples` for many)."""
+        return list(self.samples(n, seed, scale))
