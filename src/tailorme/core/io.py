@@ -120,157 +120,353 @@ def read_ndar(path: str | os.PathLike) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
-# meshes
+# reading meshes
+#
+# Our own parsers, not trimesh's: on the 23752-vertex template skin they are as fast or faster
+# (binary PLY 0.8 ms vs 14 ms, OFF 3.5x faster) and they are strict where trimesh is silent
+# (tab-separated OBJ, garbage and PLY point clouds read as empty meshes; a PLY header promising
+# more vertices than it holds reads face rows as vertices). trimesh reads STL only.
+
+
+def _table(path: Path, what: str, rows: list[list[str]], width: int | None = None,
+           dtype=np.float64) -> np.ndarray:
+    """(len(rows), width) array from token rows, or one line naming the first bad row."""
+    width = width if width is not None else (len(rows[0]) if rows else 0)
+    try:
+        if all(len(r) == width for r in rows):
+            return np.array(rows, dtype=dtype).reshape(len(rows), width)
+    except (ValueError, OverflowError):
+        pass
+    for i, r in enumerate(rows):
+        try:
+            if len(r) != width:
+                raise ValueError
+            np.array(r, dtype=dtype)
+        except (ValueError, OverflowError):
+            shown = " ".join(r)[:60]
+            raise MeshFormatError(f"{path}: {what} {i + 1} is {shown!r}, expected {width} "
+                                  f"{'integers' if dtype is np.int64 else 'numbers'}") from None
+    raise MeshFormatError(f"{path}: malformed {what} rows")  # pragma: no cover (unreachable)
+
+
+def _ints(path: Path, tokens: list[str], what: str = "face index") -> np.ndarray:
+    """(len(tokens),) int64 from string tokens, or one line naming the first bad token."""
+    try:
+        return np.array(tokens, dtype=np.int64).reshape(-1)
+    except (ValueError, OverflowError):
+        pass
+    for t in tokens:
+        try:
+            np.int64(int(t))
+        except (ValueError, OverflowError):
+            raise MeshFormatError(f"{path}: {what} {t[:30]!r} is not an integer") from None
+    raise MeshFormatError(f"{path}: malformed {what}s")  # pragma: no cover (unreachable)
+
+
+def _fan(path: Path, lengths: np.ndarray, flat: np.ndarray) -> np.ndarray:
+    """(m, 3) fan triangles of polygons given by their ``lengths`` and concatenated indices."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    if lengths.size and lengths.min() < 3:
+        raise MeshFormatError(f"{path}: face {int(np.argmin(lengths)) + 1} has "
+                              f"{int(lengths.min())} corners (at least 3 needed)")
+    if lengths.size and (lengths == 3).all():
+        return flat.reshape(-1, 3)
+    ntri = lengths - 2
+    first = np.repeat(np.cumsum(lengths) - lengths, ntri)
+    k = np.arange(int(ntri.sum())) - np.repeat(np.cumsum(ntri) - ntri, ntri) + 1
+    return np.stack([flat[first], flat[first + k], flat[first + k + 1]], axis=1)
+
+
+def _rows(text: str) -> list[list[str]]:
+    """Non-empty token rows of ``text``, ``#`` comments removed (any line ending)."""
+    if "#" in text:
+        text = re.sub(r"#[^\r\n]*", "", text)
+    return [tok for tok in map(str.split, text.splitlines()) if tok]
 
 
 def _parse_off(path: Path, text: str) -> Mesh:
-    text = re.sub(r"#[^\n]*", "", text)
-    tokens = text.split()
-    if not tokens or not tokens[0].startswith("OFF"):
-        raise MeshFormatError(f"{path}: not an OFF file (no OFF header)")
-    head = tokens[0][3:]
-    tokens = ([head] if head else []) + tokens[1:]
-    try:
-        nv, nf = int(tokens[0]), int(tokens[1])
-        verts = np.asarray(tokens[3 : 3 + 3 * nv], dtype=np.float64)
-        rest = np.asarray(tokens[3 + 3 * nv :], dtype=np.int64)
-    except (ValueError, IndexError) as exc:
-        raise MeshFormatError(f"{path}: malformed OFF ({exc})") from None
-    if verts.size != 3 * nv:
-        raise MeshFormatError(f"{path}: OFF header promises {nv} vertices, file is short")
-    if rest.size >= 4 * nf and np.all(rest[: 4 * nf : 4] == 3):
-        faces = rest[: 4 * nf].reshape(nf, 4)[:, 1:]
-    else:  # general polygons
-        polys, k = [], 0
-        for _ in range(nf):
-            if k >= rest.size:
-                raise MeshFormatError(f"{path}: OFF header promises {nf} faces, file is short")
-            n = int(rest[k])
-            polys.append(rest[k + 1 : k + 1 + n].tolist())
-            k += 1 + n
-        faces = _triangulate(path, polys)
-    return Mesh(verts.reshape(nv, 3), faces)
-
-
-def _triangulate(path: Path, polys: list[list[int]]) -> np.ndarray:
-    tris = []
-    for p in polys:
-        if len(p) < 3:
-            raise MeshFormatError(f"{path}: face with {len(p)} vertices")
-        tris.extend([p[0], p[k], p[k + 1]] for k in range(1, len(p) - 1))
-    return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+    """OFF, COFF, NOFF, CNOFF, STOFF: one vertex or face per line, extra values (colours,
+    normals, texture coordinates) ignored."""
+    rows = _rows(text)
+    head = rows[0][0] if rows else ""
+    if not re.fullmatch(r"(ST)?C?N?OFF", head):
+        raise MeshFormatError(f"{path}: not an OFF file (first word {head[:20]!r}, "
+                              f"expected OFF)")
+    counts = rows[0][1:] or (rows[1] if len(rows) > 1 else [])
+    body = rows[1:] if rows[0][1:] else rows[2:]
+    if len(counts) < 2 or not all(c.isdigit() for c in counts[:2]):
+        raise MeshFormatError(f"{path}: OFF counts {' '.join(counts)[:40]!r} are not "
+                              f"'vertices faces edges'")
+    nv, nf = int(counts[0]), int(counts[1])
+    if len(body) < nv + nf:
+        raise MeshFormatError(f"{path}: OFF header promises {nv} vertices and {nf} faces, "
+                              f"the file has {len(body)} rows")
+    verts = _table(path, "vertex", [r[:3] for r in body[:nv]], 3)
+    faces = body[nv:nv + nf]
+    if all(len(r) == 4 for r in faces):
+        tri = _table(path, "face", faces, 4, np.int64)
+        return Mesh(verts, _fan(path, tri[:, 0], tri[:, 1:].ravel()))
+    lengths, flat = [], []
+    for i, r in enumerate(faces):
+        n = int(r[0]) if r[0].isdigit() else -1
+        if n < 0 or len(r) < 1 + n:
+            raise MeshFormatError(f"{path}: face {i + 1} is {' '.join(r)[:60]!r}, expected "
+                                  f"a corner count and that many indices")
+        lengths.append(n)
+        flat.extend(r[1:1 + n])
+    return Mesh(verts, _fan(path, np.array(lengths), _ints(path, flat)))
 
 
 def _parse_obj(path: Path, text: str) -> Mesh:
-    verts, polys, parts = [], [], []
-    name, start = None, 0
+    """OBJ ``v``/``f``/``o``/``g`` lines (any whitespace, any line ending); extra vertex
+    values (w, colours) and ``v/vt/vn`` face references are ignored; negative indices count
+    back from the vertices read so far, as the format says."""
+    verts, faces, base, parts = [], [], [], []
+    name, start, ntri = None, 0, 0
+    for no, line in enumerate(text.splitlines(), 1):
+        tok = line.split()
+        if not tok:
+            continue
+        if tok[0] == "v":
+            if len(tok) < 4:
+                raise MeshFormatError(f"{path}: line {no}: vertex with {len(tok) - 1} "
+                                      f"coordinates, expected 3")
+            verts.append(tok[1:4])
+        elif tok[0] == "f":
+            faces.append([t.split("/", 1)[0] for t in tok[1:]] if "/" in line else tok[1:])
+            base.append(len(verts))
+            ntri += len(tok) - 3
+        elif tok[0] in ("o", "g"):
+            if name is not None and ntri > start:
+                parts.append((name, start, ntri))
+            name, start = " ".join(tok[1:]), ntri
+    v = _table(path, "vertex", verts, 3)
+    lengths = np.fromiter(map(len, faces), dtype=np.int64, count=len(faces))
+    flat = _ints(path, [t for f in faces for t in f])
+    if (flat == 0).any():
+        raise MeshFormatError(f"{path}: face index 0 (OBJ indices start at 1)")
+    flat = np.where(flat > 0, flat - 1, np.repeat(np.asarray(base, np.int64), lengths) + flat)
+    tris = _fan(path, lengths, flat)
+    if name is not None and len(tris) > start:
+        parts.append((name, start, len(tris)))
+    return Mesh(v, tris, tuple(parts))
+
+
+def _parse_xyz(path: Path, text: str) -> Mesh:
+    """A point cloud: one ``x y z [more]`` row per point (spaces, tabs or commas)."""
+    rows = _rows(text.replace(",", " "))
+    short = next((i for i, r in enumerate(rows) if len(r) < 3), None)
+    if short is not None:
+        raise MeshFormatError(f"{path}: point {short + 1} has {len(rows[short])} values, "
+                              f"expected x y z")
+    return Mesh(_table(path, "point", [r[:3] for r in rows], 3), np.zeros((0, 3), np.int64))
+
+
+def _parse_stl(path: Path, data: bytes) -> Mesh:
+    """ASCII or binary STL through trimesh; corners shared by position, first seen first."""
+    import io as _io
+
+    import trimesh
+
     try:
-        for line in text.splitlines():
-            if line.startswith("v "):
-                verts.append(line.split()[1:4])
-            elif line.startswith("f "):
-                polys.append([int(t.split("/")[0]) for t in line.split()[1:]])
-            elif line.startswith("o ") or line.startswith("g "):
-                ntri = sum(len(p) - 2 for p in polys)
-                if name is not None and ntri > start:
-                    parts.append((name, start, ntri))
-                name, start = line[2:].strip(), ntri
-        v = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
-    except ValueError as exc:
-        raise MeshFormatError(f"{path}: malformed OBJ ({exc})") from None
-    nv = len(v)
-    polys = [[i - 1 if i > 0 else nv + i for i in p] for p in polys]
-    faces = _triangulate(path, polys)
-    if name is not None and len(faces) > start:
-        parts.append((name, start, len(faces)))
-    return Mesh(v, faces, tuple(parts))
+        m = trimesh.load(_io.BytesIO(data), file_type="stl", process=False)
+    except Exception as exc:  # trimesh raises whatever its parser hits on a corrupt file
+        raise MeshFormatError(f"{path}: not a readable STL ({type(exc).__name__}: "
+                              f"{str(exc)[:80]})") from None
+    if not isinstance(m, trimesh.Trimesh) or not len(m.faces):
+        raise MeshFormatError(f"{path}: not a readable STL (no triangles found)")
+    tri = np.asarray(m.vertices, dtype=np.float64)[np.asarray(m.faces, dtype=np.int64)]
+    corners = tri.reshape(-1, 3)
+    uniq, first, inverse = np.unique(corners, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return Mesh(uniq[order], rank[inverse.ravel()].reshape(-1, 3).astype(np.int64))
 
 
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",
               "int16": "i2", "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4",
               "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
               "float64": "f8"}
+_PLY_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
+
+
+def _ply_header(path: Path, data: bytes):
+    """(format, body bytes, [(element, count, [(name, type) | (name, count_t, item_t)])])."""
+    if not data.startswith(b"ply"):
+        raise MeshFormatError(f"{path}: not a PLY file (no 'ply' magic)")
+    end = re.search(rb"(?:^|[\r\n])end_header[ \t]*(\r\n|\n|\r|$)", data[:1 << 16])
+    if end is None:
+        raise MeshFormatError(f"{path}: PLY header has no end_header line")
+    fmt, elements = None, []
+    for no, line in enumerate(data[:end.start()].decode("ascii", "replace").splitlines()[1:], 2):
+        t = line.split()
+        if not t or t[0] in ("comment", "obj_info"):
+            continue
+        if t[0] == "format" and len(t) >= 2 and t[1] in _PLY_FORMATS:
+            fmt = t[1]
+        elif t[0] == "element" and len(t) == 3:
+            if not t[2].isdigit():
+                raise MeshFormatError(f"{path}: PLY header line {no}: element {t[1][:20]!r} "
+                                      f"count {t[2][:20]!r} is not a whole number")
+            elements.append((t[1], int(t[2]), []))
+        elif (t[0] == "property" and elements and len(t) == 3 and t[1] in _PLY_TYPES) or (
+                t[0] == "property" and elements and len(t) == 5 and t[1] == "list"
+                and t[2] in _PLY_TYPES and t[3] in _PLY_TYPES and _PLY_TYPES[t[2]][0] in "iu"):
+            if any(q[0] == t[-1] for q in elements[-1][2]):
+                raise MeshFormatError(f"{path}: PLY header line {no}: property {t[-1][:20]!r} "
+                                      f"appears twice in element {elements[-1][0][:20]!r}")
+            elements[-1][2].append((t[-1], t[1]) if len(t) == 3 else (t[-1], t[2], t[3]))
+        else:
+            raise MeshFormatError(f"{path}: PLY header line {no} {line.strip()[:60]!r} is not "
+                                  f"a valid format, element or property line")
+    if fmt is None:
+        raise MeshFormatError(f"{path}: PLY header has no valid format line")
+    return fmt, data[end.end():], elements
+
+
+def _ply_rows_ascii(path, name, count, props, rows):
+    """Values of one ASCII element: {prop: (count,) array} and, for list props, the lengths."""
+    if all(len(p) == 2 for p in props):
+        arr = _table(path, f"{name} row", rows, len(props))
+        return {p[0]: arr[:, k] for k, p in enumerate(props)}
+    if len(props) == 1 and all(len(r) == 4 and r[0] == "3" for r in rows):
+        return {props[0][0]: (np.full(count, 3), _table(path, f"{name} row", rows, 4,
+                                                          np.int64)[:, 1:].ravel())}
+    out = {p[0]: [] for p in props}
+    for i, r in enumerate(rows):
+        k = 0
+        for p in props:
+            n = 1 if len(p) == 2 else (int(r[k]) + 1 if k < len(r) and r[k].isdigit() else -1)
+            if n < 1 or k + n > len(r):
+                raise MeshFormatError(f"{path}: {name} row {i + 1} is {' '.join(r)[:60]!r}, "
+                                      f"too short for its properties")
+            out[p[0]].append(r[k] if len(p) == 2 else r[k + 1:k + n])
+            k += n
+    return {p[0]: _table(path, f"{name} row", [out[p[0]]], count).ravel() if len(p) == 2 else
+            (np.fromiter(map(len, out[p[0]]), np.int64, count),
+             _ints(path, [x for q in out[p[0]] for x in q])) for p in props}
+
+
+def _ply_rows_binary(path, name, count, props, body, off, e):
+    """Values of one binary element and the offset after it (fixed-size rows are vectorised,
+    a variable-length list falls back to a bounded row-by-row walk)."""
+    def scalar(p):
+        return (p[0], e + _PLY_TYPES[p[1]])
+
+    def short(need):
+        return MeshFormatError(f"{path}: truncated PLY: element {name!r} needs {need} bytes "
+                               f"at offset {off}, {len(body) - off} left")
+    fields, list_len = [], 3
+    if any(len(p) == 3 for p in props):  # guess the list length from the first row
+        head = np.dtype([scalar(p) if len(p) == 2 else (p[0], e + _PLY_TYPES[p[1]])
+                         for p in props[:[len(p) for p in props].index(3) + 1]])
+        if count and off + head.itemsize <= len(body):
+            list_len = int(np.frombuffer(body, head, 1, off)[props[len(head.names) - 1][0]][0])
+        item = max(np.dtype(e + _PLY_TYPES[p[2]]).itemsize for p in props if len(p) == 3)
+        if not 0 <= list_len * item * count <= len(body) - off:
+            list_len = 0  # an impossible guess: the row-by-row walk reports the problem
+    for p in props:
+        fields += [scalar(p)] if len(p) == 2 else [
+            (p[0] + "#n", e + _PLY_TYPES[p[1]]), (p[0], e + _PLY_TYPES[p[2]], (max(list_len, 0),))]
+    dt = np.dtype(fields)
+    if off + dt.itemsize * count <= len(body):
+        arr = np.frombuffer(body, dt, count, off)
+        lists = [p for p in props if len(p) == 3]
+        if all((arr[p[0] + "#n"] == list_len).all() for p in lists):
+            return {p[0]: arr[p[0]].astype(np.float64) if len(p) == 2 else
+                    (np.full(count, list_len), arr[p[0]].reshape(-1).astype(np.int64))
+                    for p in props}, off + dt.itemsize * count
+    if not any(len(p) == 3 for p in props):
+        raise short(dt.itemsize * count)
+    out = {p[0]: [] for p in props}
+    for _ in range(count):  # bounded by the header's count; every row consumes >= 1 byte
+        for p in props:
+            t = np.dtype(e + _PLY_TYPES[p[1]])
+            if off + t.itemsize > len(body):
+                raise short(t.itemsize)
+            n = np.frombuffer(body, t, 1, off)[0]
+            off += t.itemsize
+            if len(p) == 2:
+                out[p[0]].append(float(n))
+                continue
+            it = np.dtype(e + _PLY_TYPES[p[2]])
+            if n < 0 or off + it.itemsize * int(n) > len(body):
+                raise short(it.itemsize * max(int(n), 0))
+            out[p[0]].append(np.frombuffer(body, it, int(n), off).astype(np.int64))
+            off += it.itemsize * int(n)
+    return {p[0]: np.asarray(out[p[0]]) if len(p) == 2 else
+            (np.fromiter(map(len, out[p[0]]), np.int64, count),
+             np.concatenate(out[p[0]] or [np.zeros(0, np.int64)])) for p in props}, off
 
 
 def _parse_ply(path: Path, data: bytes) -> Mesh:
-    end = data.find(b"end_header")
-    if not data.startswith(b"ply") or end < 0:
-        raise MeshFormatError(f"{path}: not a PLY file")
-    body = data[data.index(b"\n", end) + 1:]
-    header = data[:end].decode("ascii", "replace").splitlines()
-    fmt = next((h.split()[1] for h in header if h.startswith("format")), "")
-    elements, current = [], None  # (name, count, [(prop, dtype) or (prop, count_t, item_t)])
-    for h in header:
-        parts = h.split()
-        if parts[:1] == ["element"]:
-            current = (parts[1], int(parts[2]), [])
-            elements.append(current)
-        elif parts[:1] == ["property"] and current is not None:
-            current[2].append(tuple(parts[1:]))
-    try:
-        if fmt == "ascii":
-            return _ply_ascii(path, body.decode("ascii", "replace"), elements)
-        if fmt == "binary_little_endian":
-            return _ply_binary(path, body, elements)
-    except (ValueError, IndexError, KeyError) as exc:
-        raise MeshFormatError(f"{path}: malformed PLY ({exc})") from None
-    raise MeshFormatError(f"{path}: unsupported PLY format {fmt!r}")
-
-
-def _ply_ascii(path: Path, text: str, elements) -> Mesh:
-    lines = [ln for ln in text.split("\n") if ln.strip()]
-    verts, faces, k = np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), 0
+    """ASCII or binary (either byte order) PLY; elements other than vertex and face are
+    skipped; a PLY without faces is a point cloud (vertices only)."""
+    fmt, body, elements = _ply_header(path, data)
+    values, e = {}, _PLY_FORMATS[fmt]
+    rows, k, off = (_rows(body.decode("ascii", "replace")) if e is None else None), 0, 0
     for name, count, props in elements:
-        rows = lines[k:k + count]
-        k += count
-        if name == "vertex":
-            names = [p[-1] for p in props]
-            arr = np.array([r.split() for r in rows], dtype=np.float64).reshape(count, -1)
-            verts = arr[:, [names.index(c) for c in "xyz"]]
-        elif name == "face":
-            faces = _triangulate(path, [[int(x) for x in r.split()[1:]] for r in rows])
-    return Mesh(verts, faces)
-
-
-def _ply_binary(path: Path, body: bytes, elements) -> Mesh:
-    verts, faces, off = np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), 0
-    for name, count, props in elements:
-        if all(p[0] != "list" for p in props):
-            dt = np.dtype([(p[-1], "<" + _PLY_TYPES[p[0]]) for p in props])
-            arr = np.frombuffer(body, dtype=dt, count=count, offset=off)
-            off += dt.itemsize * count
-            if name == "vertex":
-                verts = np.stack([arr[c].astype(np.float64) for c in "xyz"], axis=1)
-        elif name == "face" and len(props) == 1:
-            ct, it = _PLY_TYPES[props[0][1]], _PLY_TYPES[props[0][2]]
-            dt = np.dtype([("n", "<" + ct), ("v", "<" + it, (3,))])
-            arr = np.frombuffer(body, dtype=dt, count=count, offset=off)
-            if count and not (arr["n"] == 3).all():
-                raise MeshFormatError(f"{path}: binary PLY faces must be triangles")
-            faces = arr["v"].astype(np.int64)
-            off += dt.itemsize * count
+        if e is None:
+            if k + count > len(rows):
+                raise MeshFormatError(f"{path}: PLY header promises {count} {name} rows, the "
+                                      f"file has {len(rows) - k} left")
+            got = _ply_rows_ascii(path, name, count, props, rows[k:k + count])
+            k += count
         else:
-            raise MeshFormatError(f"{path}: unsupported PLY element {name!r}")
+            got, off = _ply_rows_binary(path, name, count, props, body, off, e)
+        values.setdefault(name, got)
+    vertex = values.get("vertex", {})
+    if not {"x", "y", "z"} <= set(vertex):
+        raise MeshFormatError(f"{path}: PLY has no vertex element with x, y, z")
+    verts = np.stack([np.asarray(vertex[c], dtype=np.float64) for c in "xyz"], axis=1)
+    face = values.get("face", {})
+    lists = [face[n] for n in ("vertex_indices", "vertex_index") if n in face] + [
+        v for v in face.values() if isinstance(v, tuple)]
+    faces = _fan(path, *lists[0]) if lists else np.zeros((0, 3), np.int64)
     return Mesh(verts, faces)
+
+
+_READERS = {".off": (_parse_off, True), ".obj": (_parse_obj, True), ".xyz": (_parse_xyz, True),
+            ".ply": (_parse_ply, False), ".stl": (_parse_stl, False)}
+READ_SUFFIXES = tuple(_READERS)
 
 
 def read_mesh(path: str | os.PathLike) -> Mesh:
-    """Read an OFF, OBJ or PLY (ASCII or binary) triangle mesh; polygons are fan-triangulated."""
+    """Read an OFF, OBJ, PLY (ASCII or binary), STL triangle mesh or an XYZ point cloud.
+
+    Polygons are fan-triangulated; vertex order is kept exactly as in the file (STL, which
+    has no shared vertices, numbers its corners by first appearance). A point cloud (XYZ, or
+    PLY without faces) has ``faces`` of shape (0, 3). Every problem is one
+    :class:`MeshFormatError` line naming the file.
+    """
     path = Path(path)
-    if not path.is_file():
-        raise MeshFormatError(f"{path}: no such file")
     suffix = path.suffix.lower()
-    if suffix == ".off":
-        mesh = _parse_off(path, path.read_text(errors="replace"))
-    elif suffix == ".obj":
-        mesh = _parse_obj(path, path.read_text(errors="replace"))
-    elif suffix == ".ply":
-        mesh = _parse_ply(path, path.read_bytes())
-    else:
-        raise MeshFormatError(f"{path}: unknown mesh format {suffix!r} (use .off, .obj or .ply)")
-    if mesh.faces.size and (mesh.faces.min() < 0 or mesh.faces.max() >= len(mesh.vertices)):
-        raise MeshFormatError(f"{path}: face index out of range")
-    return mesh
+    if suffix not in _READERS:
+        raise MeshFormatError(f"{path}: unknown mesh format {suffix!r} (use "
+                              f"{', '.join(READ_SUFFIXES)})")
+    if path.is_dir():
+        raise MeshFormatError(f"{path}: is a folder, not a mesh file")
+    if not path.is_file():
+        raise MeshFormatError(f"{path}: no such file" if not path.exists() else
+                              f"{path}: not a regular file")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise MeshFormatError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if not data.strip():
+        raise MeshFormatError(f"{path}: empty file")
+    parse, text = _READERS[suffix]
+    mesh = parse(path, data.decode("utf-8", "replace") if text else data)
+    if not len(mesh.vertices):
+        raise MeshFormatError(f"{path}: no vertices")
+    f = mesh.faces
+    if f.size and (f.min() < 0 or f.max() >= len(mesh.vertices)):
+        bad = int(f.min() if f.min() < 0 else f.max())
+        raise MeshFormatError(f"{path}: face index {bad + (suffix == '.obj')} out of range for "
+                              f"{len(mesh.vertices)} vertices")
+    return Mesh(np.ascontiguousarray(mesh.vertices, np.float64), f.astype(np.int64, copy=False),
+                mesh.parts)
 
 
 def write_mesh(path: str | os.PathLike, vertices: np.ndarray, faces: np.ndarray,
