@@ -110,7 +110,13 @@ def test_units_and_stature_from_the_height(template, scale, words):
 
 
 def test_huge_finite_and_degenerate_coordinates(template):
-    refused(template.mean_skin * 1e300, template, "m tall")
+    m = template.mean_skin
+    refused((m - m.mean(0)) * 1e300, template, "m tall")
+    refused(m * 1e300, template, "m tall")
+    refused(m + [0, 0, 1e9], template, "from the origin")
+    far, _ = align_skin(m + [0, 0, 1e7], template)
+    assert np.abs(far - m).max() < 1e-8
+    refused(np.tile([[1e308, -1e308, 0]], (len(m), 1)), template, "coincide")
     refused(np.ones_like(template.mean_skin), template, "coincide")
     bad = template.mean_skin.copy()
     bad[7] = np.inf

@@ -37,6 +37,9 @@ from .template import N_SKIN, Template
 ORDER_RESIDUAL = 0.3
 #: Plausible adult stature in metres (issue-level bound for the model's population).
 STATURE_RANGE_M = (1.2, 2.3)
+#: Farthest accepted centroid from the origin, in body sizes (there float64 coordinates keep
+#: the shape to 2e-8 of the body's size, 0.04 micrometres on a 1.7 m body).
+MAX_OFFSET = 1e8
 #: Largest accepted tilt of the body's up axis away from +y, in degrees.
 MAX_TILT_DEG = 20.0
 #: Tilt (degrees) and relative residual above which an accepted body gets a warning.
@@ -155,13 +158,21 @@ def align_skin(skin: np.ndarray, template: Template, *, name: str = "skin",
         bad = int((~np.isfinite(x)).any(axis=1).sum())
         raise InvalidInputError(f"{name}: skin has NaN or infinite coordinates ({bad} vertices)")
     mean = template.mean_skin
-    # Normalise first so that huge (finite) coordinates cannot overflow the squares.
-    xc = x - x.mean(axis=0)
+    # Work on coordinates divided by their largest magnitude: huge finite values cannot
+    # overflow the sums, and every quantity below is invariant to that positive scale.
+    scale = float(np.abs(x).max())
+    centre = (x / scale).mean(axis=0) * scale if scale > 0 else np.zeros(3)
+    xc = x - centre
     extent = float(np.abs(xc).max())
-    if extent == 0.0:
+    if not extent > 1e-12 * scale:
         raise InvalidInputError(f"{name}: all vertices coincide (not a body)")
+    if np.abs(centre).max() > MAX_OFFSET * extent:
+        raise InvalidInputError(
+            f"{name}: the body's centre is {np.abs(centre).max():.3g} units from the origin, "
+            f"too far to keep its shape in floating point: move it near the origin")
+    xc = xc / extent  # centred, largest magnitude 1
     mc = mean - mean.mean(axis=0)
-    (res_p, rot_p), (res_m, rot_m) = _kabsch(xc / extent, mc)
+    (res_p, rot_p), (res_m, rot_m) = _kabsch(xc, mc)
     mirrored = res_m < res_p
     residual, rotation = (res_m, rot_m) if mirrored else (res_p, rot_p)
     if residual > ORDER_RESIDUAL:
@@ -170,7 +181,7 @@ def align_skin(skin: np.ndarray, template: Template, *, name: str = "skin",
             f"them onto the template; residual {residual:.2f} of the body's size, a registered "
             f"body stays below {ORDER_RESIDUAL}): the skin must be registered to the template "
             f"first ({N_SKIN} vertices in the template's order)")
-    height = float(np.ptp(xc @ rotation[1]))
+    height = float(np.ptp(xc @ rotation[1])) * extent
     problem = units_problem(height, *STATURE_RANGE_M)
     if problem is None:
         problem = _orientation_problem(rotation, mirrored)
@@ -180,7 +191,8 @@ def align_skin(skin: np.ndarray, template: Template, *, name: str = "skin",
     # Yaw: closed-form 2D Procrustes in the horizontal plane (any angle, including 180).
     a = float((xc[:, 0] * mc[:, 0] + xc[:, 2] * mc[:, 2]).sum())
     b = float((xc[:, 2] * mc[:, 0] - xc[:, 0] * mc[:, 2]).sum())
-    yaw = math.degrees(math.atan2(b, a)) if align else 0.0
+    # rounded to 1e-9 degrees (2e-11 m at 1 m) so that a body already in the frame stays bit-exact
+    yaw = round(math.degrees(math.atan2(b, a)), 9) + 0.0 if align else 0.0
     r = _yaw(yaw)
     band = pelvis_band(template)
     t = mean[band].mean(axis=0) - r @ x[band].mean(axis=0) if align else np.zeros(3)
@@ -203,7 +215,7 @@ def align_skin(skin: np.ndarray, template: Template, *, name: str = "skin",
         "translation_m": t.round(9).tolist(),
         "tilt_deg": round(tilt, 3),
         "height_m": round(float(np.ptp(aligned[:, 1])), 6),
-        "size_ratio": round(float(np.sqrt((xc ** 2).sum() / (mc ** 2).sum())), 6),
+        "size_ratio": round(extent * float(np.sqrt((xc ** 2).sum() / (mc ** 2).sum())), 6),
         "procrustes_residual_mm": round(1000.0 * rms, 3),
         "warnings": warnings,
     }

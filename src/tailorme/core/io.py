@@ -288,6 +288,9 @@ _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
               "int16": "i2", "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4",
               "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
               "float64": "f8"}
+_STRUCT = {"char": "b", "int8": "b", "uchar": "B", "uint8": "B", "short": "h", "int16": "h",
+           "ushort": "H", "uint16": "H", "int": "i", "int32": "i", "uint": "I", "uint32": "I",
+           "float": "f", "float32": "f", "double": "d", "float64": "d"}
 _PLY_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
 
 
@@ -379,25 +382,38 @@ def _ply_rows_binary(path, name, count, props, body, off, e):
                     for p in props}, off + dt.itemsize * count
     if not any(len(p) == 3 for p in props):
         raise short(dt.itemsize * count)
-    out = {p[0]: [] for p in props}
-    for _ in range(count):  # bounded by the header's count; every row consumes >= 1 byte
+    # Row by row (bounded by the header's count; every row consumes >= 1 byte), reading only
+    # the counts and scalars here and gathering every list's items in one vectorised step.
+    out = {p[0]: ([], []) if len(p) == 3 else [] for p in props}
+    codes = {p[0]: (struct.Struct(e + _STRUCT[p[1]]), np.dtype(e + _PLY_TYPES[p[-1]]).itemsize)
+             for p in props}
+    for _ in range(count):
         for p in props:
-            t = np.dtype(e + _PLY_TYPES[p[1]])
-            if off + t.itemsize > len(body):
-                raise short(t.itemsize)
-            n = np.frombuffer(body, t, 1, off)[0]
-            off += t.itemsize
+            st, isz = codes[p[0]]
+            if off + st.size > len(body):
+                raise short(st.size)
+            n = st.unpack_from(body, off)[0]
+            off += st.size
             if len(p) == 2:
-                out[p[0]].append(float(n))
+                out[p[0]].append(n)
                 continue
-            it = np.dtype(e + _PLY_TYPES[p[2]])
-            if n < 0 or off + it.itemsize * int(n) > len(body):
-                raise short(it.itemsize * max(int(n), 0))
-            out[p[0]].append(np.frombuffer(body, it, int(n), off).astype(np.int64))
-            off += it.itemsize * int(n)
-    return {p[0]: np.asarray(out[p[0]]) if len(p) == 2 else
-            (np.fromiter(map(len, out[p[0]]), np.int64, count),
-             np.concatenate(out[p[0]] or [np.zeros(0, np.int64)])) for p in props}, off
+            if n < 0 or off + isz * n > len(body):
+                raise short(isz * max(n, 0))
+            out[p[0]][0].append(off)
+            out[p[0]][1].append(n)
+            off += isz * n
+    got = {}
+    for p in props:
+        if len(p) == 2:
+            got[p[0]] = np.asarray(out[p[0]], dtype=np.float64)
+            continue
+        starts, lengths = (np.asarray(x, dtype=np.int64) for x in out[p[0]])
+        dt = np.dtype(e + _PLY_TYPES[p[2]])
+        first = np.repeat(starts, lengths) + dt.itemsize * (
+            np.arange(int(lengths.sum())) - np.repeat(np.cumsum(lengths) - lengths, lengths))
+        raw = np.frombuffer(body, np.uint8)[first[:, None] + np.arange(dt.itemsize)]
+        got[p[0]] = (lengths, raw.copy().view(dt).ravel().astype(np.int64))
+    return got, off
 
 
 def _parse_ply(path: Path, data: bytes) -> Mesh:

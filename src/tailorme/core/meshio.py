@@ -24,11 +24,17 @@ HEIGHT_RANGE_M = (0.8, 2.6)
 
 
 def _same_faces(a: np.ndarray, b: np.ndarray) -> bool:
+    """Same triangles as vertex sets, in any order and orientation."""
     if a.shape != b.shape:
         return False
-    ra = np.sort(np.sort(a, axis=1).view([("", a.dtype)] * 3).ravel())
-    rb = np.sort(np.sort(b, axis=1).view([("", b.dtype)] * 3).ravel())
-    return bool(np.array_equal(ra, rb))
+    if np.array_equal(a, b):
+        return True
+    n = int(max(a.max(initial=0), b.max(initial=0))) + 1
+
+    def keys(f):  # one int64 per triangle (n**3 < 2**63 for n < 2 million)
+        f = np.sort(f.astype(np.int64), axis=1)
+        return np.sort((f[:, 0] * n + f[:, 1]) * n + f[:, 2])
+    return n < 2_000_000 and bool(np.array_equal(keys(a), keys(b)))
 
 
 def check_units(name: str, vertices: np.ndarray) -> None:
