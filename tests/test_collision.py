@@ -10,69 +10,6 @@ from tailorme.core import collision as C
 from tailorme.errors import InvalidInputError
 from tailorme.mesh.geometry import vertex_normals
 from tailorme.core.layers import Layers
-from meshes import icosphere
-
-
-# --- small meshes -------------------------------------------------------------------------
-
-def brute_force(V1, F1, V2, F2):
-    i, j = np.meshgrid(np.arange(len(F1)), np.arange(len(F2)), indexing="ij")
-    i, j = i.ravel(), j.ravel()
-    hit = C.triangles_intersect(V1[F1[i]], V2[F2[j]])
-    return {(int(a), int(b)) for a, b in zip(i[hit], j[hit])}
-
-
-T = lambda *p: np.array(p, dtype=float)  # noqa: E731
-A = T([0, 0, 0], [1, 0, 0], [0, 1, 0])
-CASES = {
-    "crossing": (T([0.2, 0.2, -1], [0.2, 0.2, 1], [1, 1, 0.5]), True),
-    "disjoint, parallel": (T([0, 0, 1], [1, 0, 1], [0, 1, 1]), False),
-    "touch at a vertex": (T([0, 0, 0], [-1, 0, 1], [0, -1, 1]), True),
-    "vertex on an edge": (T([0.5, 0, 0], [0.5, -1, 1], [0.5, -1, -1]), True),
-    "coplanar overlapping": (T([0.2, 0.2, 0], [2, 0.2, 0], [0.2, 2, 0]), True),
-    "coplanar disjoint": (T([1, 1, 0], [2, 1, 0], [1, 2, 0]), False),
-    "coplanar touching": (T([0.5, 0.5, 0], [2, 0.5, 0], [0.5, 2, 0]), True),
-    "coplanar contained": (T([0.1, 0.1, 0], [0.3, 0.1, 0], [0.1, 0.3, 0]), True),
-    "edge in plane, outside": (T([2, 0, 0], [3, 0, 0], [2, 0, 1]), False),
-    "edge in plane, crossing": (T([-1, 0.3, 0], [2, 0.3, 0], [0, 0.3, 1]), True),
-    "near miss above": (T([0.2, 0.2, 1e-9], [1, 0.2, 1], [0.2, 1, 1]), False),
-    "pierces the plane outside": (T([2, 2, -1], [2, 2, 1], [3, 3, 0]), False),
-}
-
-
-@pytest.mark.parametrize("name", list(CASES))
-def test_triangle_triangle_cases(name):
-    B, expected = CASES[name]
-    for P, Q in ((A, B), (B, A), (A[[1, 2, 0]], B[[0, 2, 1]])):  # symmetric, order-free
-        assert C.triangles_intersect(P[None], Q[None])[0] == expected, name
-
-
-@pytest.mark.parametrize("sub1, sub2", [(2, 2), (0, 3)])
-def test_grid_matches_brute_force(sub1, sub2):
-    rng = np.random.default_rng(sub1 + sub2)
-    V1, F1 = icosphere(sub1, 1.0)
-    V2, F2 = icosphere(sub2, 0.8, (0.5, 0.1, 0.05))
-    V1 = V1 + rng.normal(scale=0.01, size=V1.shape)  # break the symmetric coincidences
-    pairs = C.mesh_intersections(V1, F1, V2, F2)
-    ref = brute_force(V1, F1, V2, F2)
-    assert len(ref) > 20
-    assert {tuple(p) for p in pairs.tolist()} == ref
-    assert len(pairs) == len(ref)  # each pair once
-    if sub1 == 0:  # big faces crossing more than 16 small ones exercise the overflow path
-        assert np.bincount(pairs[:, 0]).max() > 16
-
-
-def test_winding_number_icosphere():
-    V, F = icosphere(3, 1.0)
-    rng = np.random.default_rng(0)
-    P = rng.uniform(-1.5, 1.5, size=(4000, 3))
-    r = np.linalg.norm(P, axis=1)
-    P, r = P[np.abs(r - 1) > 0.02], r[np.abs(r - 1) > 0.02]  # away from the facets
-    w = C.winding_number(V, F, P)
-    np.testing.assert_array_equal(w, (r < 1).astype(float))
-    # points exactly on the x = 0 and y = 0 planes hit vertices and edges of the ray grid
-    Q = np.array([[0.0, 0.0, 0.0], [0.0, 0.5, 0.0], [0.5, 0.0, 0.0], [0.0, 0.0, 0.5]])
-    np.testing.assert_array_equal(C.winding_number(V, F, Q), 1.0)
 
 
 # --- the real template --------------------------------------------------------------------
@@ -186,6 +123,39 @@ def test_viewer_mode(template, colliding):
     assert report.converged and report.iterations <= 10
     assert C.count_intersections(template.mean_skin, new, template) == 0
     assert len(C.wrap_outside_skin(template.mean_skin, new, template)) == 0
+
+
+def test_settle_reaches_the_margin(template, colliding, wrap_resolved):
+    """The settle branch: iterating on while C is short of the margin (measured against the
+    planes the last solve targeted) takes the collided vertices ~2.5 mm deep; stopping at "no
+    crossing" leaves them shallower after fewer iterations."""
+    W, _, _, collided = colliding
+    new, report = C.CollisionResolver(template, settle=False).resolve_wrap(template.mean_skin, W)
+    settled = wrap_resolved[3]
+    assert report.converged and report.final_intersections == 0
+    assert report.iterations < settled.iterations
+    shallow = C.wrap_clearance(template.mean_skin, new, template)[collided].max()
+    deep = C.wrap_clearance(template.mean_skin, wrap_resolved[2], template)[collided].max()
+    assert deep < -0.0018 < shallow  # settle: within 0.5 mm of the 2.5 mm margin
+    # a tighter settle tolerance goes deeper still
+    tight, rep = C.CollisionResolver(template, settle=0.0002).resolve_wrap(template.mean_skin, W)
+    assert C.wrap_clearance(template.mean_skin, tight, template)[collided].max() < -0.0022
+    assert rep.iterations >= settled.iterations
+
+
+def test_config(template):
+    cfg = C.CollisionConfig(mode="viewer", margin=0.002)
+    res = C.CollisionResolver(template, cfg, max_outer=7)
+    assert res.config == cfg.replace(max_outer=7) and res.margin == 0.002 and res.max_outer == 7
+    assert cfg.settle_depth is None and C.CollisionConfig().settle_depth == 0.0005
+    assert C.CollisionConfig(settle=False).settle_depth is None
+    with pytest.raises(AttributeError):
+        cfg.margin = 0.0  # frozen
+    for bad in (dict(mode="shapeop"), dict(inner=0), dict(margin=-1.0)):
+        with pytest.raises(ValueError):
+            C.CollisionConfig(**bad)
+    import tailorme
+    assert tailorme.CollisionConfig is C.CollisionConfig
 
 
 def test_literal_normalisation_drifts(template):

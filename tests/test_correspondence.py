@@ -14,6 +14,7 @@ import pytest
 anny = pytest.importorskip("anny")
 torch = pytest.importorskip("torch")
 
+from tailorme.mesh.nricp import flipped  # noqa: E402
 from tailorme.population import correspondence as C  # noqa: E402
 
 CACHE = Path.home() / ".cache" / "tailorme"
@@ -29,7 +30,7 @@ def _anny(corr, **phen):
     model = C.anny_model()
     p = dict(corr.phenotype, **phen)
     with torch.no_grad():
-        return C._posed(model, p, corr.pose_tensor())[0].numpy().astype(np.float64)
+        return C.posed(model, p, corr.pose_tensor())[0].numpy().astype(np.float64)
 
 
 def test_frames_round_trip_and_handedness():
@@ -93,7 +94,7 @@ def test_other_phenotype_is_clean(corr, template):
     a, b, c = big[F[:, 0]], big[F[:, 1]], big[F[:, 2]]
     area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
     assert area.min() > 0
-    assert C._flipped(big, ref, F).mean() < 1e-3
+    assert flipped(big, ref, F).mean() < 1e-3
     assert np.ptp(big[:, 1]) > np.ptp(ref[:, 1]) + 0.1  # taller
 
 
@@ -110,7 +111,7 @@ def test_height_tracks_anny(corr, template):
     skins = C.anny_skins(template, SEX, {"height": heights}, cache_dir=CACHE)
     model = C.anny_model()
     with torch.no_grad():
-        V = C._posed(model, dict(corr.phenotype, height=heights), corr.pose_tensor(3), batch=3)
+        V = C.posed(model, dict(corr.phenotype, height=heights), corr.pose_tensor(3), batch=3)
     body = C._parts(model)["body_v"]
     anny_h = (V[:, body, 2].max(1).values - V[:, body, 2].min(1).values).numpy()
     assert np.abs(np.ptp(skins[..., 1], axis=1) - anny_h).max() < 0.01
@@ -119,7 +120,7 @@ def test_height_tracks_anny(corr, template):
 def test_mapping_is_fast(corr):
     model = C.anny_model()
     with torch.no_grad():
-        V = C._posed(model, corr.phenotype, corr.pose_tensor(32), batch=32)
+        V = C.posed(model, corr.phenotype, corr.pose_tensor(32), batch=32)
     C.to_template(corr, V[:1])  # compile / load the kernel
     best = np.inf
     for _ in range(3):

@@ -52,7 +52,7 @@ def test_level_sizes_and_faces(small):
             V, F = h.vertices[l][h.layer_slice(l, k)], h.faces[l][k]
             assert F.min() >= 0 and F.max() < len(V)
             assert euler(V, F) == chi  # topology preserved at every level
-            assert len(D._boundary_loops(F)) == loops
+            assert len(D.boundary_loops(F)) == loops
 
 
 def test_down_up_operators(small):
@@ -178,7 +178,7 @@ def test_template_hierarchy_shapes(real, template):
             # topology kept: the wrap stays a disc with 5 holes (chi = -3), the skin a sphere
             V, F = h.vertices[l][h.layer_slice(l, k)], h.faces[l][k]
             assert euler(V, F) == (-3, 2)[k]
-    assert [len(x) for x in D._boundary_loops(h.faces[-1][0])] == [3] * 5
+    assert [len(x) for x in D.boundary_loops(h.faces[-1][0])] == [3] * 5
 
 
 def test_template_cache(real, template):

@@ -49,7 +49,7 @@ def test_bones_follow_the_wrap(template, bones):
 
 
 def test_bones_embedded_in_the_mean_stay_inside_its_skin(template, mean, bones):
-    from tailorme.core.collision import winding_number
+    from tailorme.mesh.intersect import winding_number
 
     b = bones(mean)
     inside = np.abs(winding_number(mean.skin, template.skin_faces, b)) > 0.5

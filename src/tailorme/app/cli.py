@@ -77,7 +77,7 @@ def _pipeline(sex: str, model: Optional[Path], device: str, method: str, collisi
               bones: bool = True):
     from ..shape.fit import FitConfig
     from ..shape.pipeline import Pipeline
-    from ..shape.post import PostConfig
+    from ..shape.post import POST_COLLISION, PostConfig
     from ..shape.model import TailorMe
     from ..core.template import load_template
 
@@ -92,7 +92,7 @@ def _pipeline(sex: str, model: Optional[Path], device: str, method: str, collisi
     if model is not None and m.sex != sex:
         typer.echo(f"note: {model} is a {m.sex} model", err=True)
     return Pipeline(m, FitConfig(method=method),
-                    PostConfig(collision_mode=collisions, bones=bones))
+                    PostConfig(collision=POST_COLLISION.replace(mode=collisions), bones=bones))
 
 
 def _write_outcome(out: Path, stem: str, oc, template, fmt: str) -> list[Path]:

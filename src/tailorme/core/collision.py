@@ -1,315 +1,40 @@
 """Skin / skeleton-wrap intersections: detection and resolution (paper section 5.2, Eq. 7-10).
 
 Detection tests the cut wrap's triangles (13391 vertices, 26552 faces; E has no wrap) against
-every skin triangle (47500) with a uniform grid over triangle bounding boxes and an exact-ish
-double-precision triangle-triangle test built from orientation predicates (closed triangles:
-touching counts). A second, independent check (:func:`wrap_outside_skin`) evaluates the winding
-number of the closed skin at the wrap vertices by signed ray crossings.
+every skin triangle (47500) with the uniform grid and exact triangle-triangle test of
+:mod:`tailorme.mesh.intersect` (closed triangles: touching counts). A second, independent
+check (:func:`wrap_outside_skin`) evaluates the winding number of the closed skin at the wrap
+vertices by signed ray crossings.
 
-Resolution (:class:`CollisionResolver`) keeps one layer fixed and moves the other by a
-projective-dynamics local/global solve of paper Eq. 7,
+Resolution (:class:`CollisionResolver`, options in :class:`CollisionConfig`) keeps one layer
+fixed and moves the other by a projective-dynamics local/global solve of paper Eq. 7,
 
     E(B) = E_reg(B, B_bar) + E_close(B, B_bar) + w_coll E_coll(B, S),
 
 with a sparse Cholesky factorisation per outer iteration (the matrix changes only when the
-collision set or the weights do). ``mode="viewer"`` reproduces the authors' viewer instead
-(reference-viewer.md 5.4). All positions are metres.
+collision set or the weights do). ``mode="viewer"`` reproduces the authors' viewer instead.
+All positions are metres.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 
-import numba as nb
 import numpy as np
 import scipy.sparse as sp
-from scipy.spatial import cKDTree
 
 from ..errors import InvalidInputError
-from ..mesh.geometry import adjacency, face_normals, vertex_normals
-from .layers import Layers, check_points
+from ..mesh.closest import NearestFaces, closest_on_faces
+from ..mesh.geometry import adjacency, cotan_laplacian, face_normals, vertex_areas, vertex_normals
+from ..mesh.intersect import TriangleGrid, mesh_intersections, winding_number
 from ..mesh.solvers import SPDSolver
-from ..population.stitch import cotan_laplacian
+from .layers import Layers, check_points
 from .template import N_SKIN, N_WRAP, Template
 
-# ---------------------------------------------------------------------------------------------
-# predicates (numba). _orient(a, b, c, d) > 0 when d lies below the CCW triangle abc, i.e. on
-# the side opposite its right-hand normal. Only signs are used, so exact zeros mean contact.
-
-
-@nb.njit(cache=True, inline="always")
-def _orient(a, b, c, d):
-    ax, ay, az = a[0] - d[0], a[1] - d[1], a[2] - d[2]
-    bx, by, bz = b[0] - d[0], b[1] - d[1], b[2] - d[2]
-    cx, cy, cz = c[0] - d[0], c[1] - d[1], c[2] - d[2]
-    return ax * (by * cz - bz * cy) + ay * (bz * cx - bx * cz) + az * (bx * cy - by * cx)
-
-
-@nb.njit(cache=True)
-def _coplanar(p0, p1, p2, q0, q1, q2):
-    """Closed coplanar triangles P, Q (a segment if p2 = p1) overlap? Separating axes: the six
-    edge normals, projected where Q is largest (a degenerate edge never separates)."""
-    n = np.abs(np.cross(q1 - q0, q2 - q0))
-    k = 0 if n[0] >= n[1] and n[0] >= n[2] else (1 if n[1] >= n[2] else 2)
-    i, j = (k + 1) % 3, (k + 2) % 3
-    P, Q = (p0, p1, p2), (q0, q1, q2)
-    for T in (P, Q):
-        for e in range(3):
-            a, b = T[e], T[(e + 1) % 3]
-            nx, ny = a[j] - b[j], b[i] - a[i]
-            lp, hp, lq, hq = np.inf, -np.inf, np.inf, -np.inf
-            for m in range(3):
-                sp_, sq = P[m][i] * nx + P[m][j] * ny, Q[m][i] * nx + Q[m][j] * ny
-                lp, hp, lq, hq = min(lp, sp_), max(hp, sp_), min(lq, sq), max(hq, sq)
-            if hp < lq or hq < lp:
-                return False
-    return True
-
-
-@nb.njit(cache=True)
-def _seg_tri(p, q, a, b, c):
-    """Closed segment pq against closed triangle abc."""
-    sp_, sq = _orient(a, b, c, p), _orient(a, b, c, q)
-    if (sp_ > 0 and sq > 0) or (sp_ < 0 and sq < 0):
-        return False
-    if sp_ == 0 and sq == 0:  # the segment lies in the triangle's plane
-        return _coplanar(p, q, q, a, b, c)
-    # the line pq meets the plane inside the segment; Pluecker signs: inside the triangle?
-    o1, o2, o3 = _orient(p, q, a, b), _orient(p, q, b, c), _orient(p, q, c, a)
-    return (o1 >= 0 and o2 >= 0 and o3 >= 0) or (o1 <= 0 and o2 <= 0 and o3 <= 0)
-
-
-@nb.njit(cache=True)
-def _tri_tri(p0, p1, p2, q0, q1, q2):
-    """Do the closed triangles P and Q share a point (touching counts)? Non-coplanar, the
-    intersection's endpoints lie on edges: they meet iff an edge of one meets the other."""
-    d0, d1, d2 = _orient(q0, q1, q2, p0), _orient(q0, q1, q2, p1), _orient(q0, q1, q2, p2)
-    if (d0 > 0 and d1 > 0 and d2 > 0) or (d0 < 0 and d1 < 0 and d2 < 0):
-        return False
-    e0, e1, e2 = _orient(p0, p1, p2, q0), _orient(p0, p1, p2, q1), _orient(p0, p1, p2, q2)
-    if (e0 > 0 and e1 > 0 and e2 > 0) or (e0 < 0 and e1 < 0 and e2 < 0):
-        return False
-    if d0 == 0 and d1 == 0 and d2 == 0:
-        return _coplanar(p0, p1, p2, q0, q1, q2)
-    return (_seg_tri(p0, p1, q0, q1, q2) or _seg_tri(p1, p2, q0, q1, q2)
-            or _seg_tri(p2, p0, q0, q1, q2) or _seg_tri(q0, q1, p0, p1, p2)
-            or _seg_tri(q1, q2, p0, p1, p2) or _seg_tri(q2, q0, p0, p1, p2))
-
-
-@nb.njit(cache=True)
-def _tri_tri_batch(P, Q):
-    out = np.zeros(P.shape[0], np.bool_)
-    for r in range(P.shape[0]):
-        out[r] = _tri_tri(P[r, 0], P[r, 1], P[r, 2], Q[r, 0], Q[r, 1], Q[r, 2])
-    return out
-
-
-def triangles_intersect(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """(m,) bool: does closed triangle ``P[r]`` (m, 3, 3) meet ``Q[r]`` (m, 3, 3)?"""
-    P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3, 3)
-    Q = np.ascontiguousarray(Q, dtype=np.float64).reshape(-1, 3, 3)
-    return _tri_tri_batch(P, Q)
-
-
-# ---------------------------------------------------------------------------------------------
-# uniform grid over triangle bounding boxes (cell = mean box extent: ~1-8 cells per triangle)
-
-
-@nb.njit(cache=True)
-def _grid_build(c0, c1, dims):
-    """CSR cell -> faces lists; face t covers the cells c0[t] .. c1[t] (inclusive, (n, 3))."""
-    cnt = np.zeros(dims[0] * dims[1] * dims[2] + 1, np.int64)
-    start, items, fill = cnt, cnt, cnt
-    for pass_ in range(2):
-        if pass_ == 1:
-            start = np.cumsum(cnt)
-            items, fill = np.empty(start[-1], np.int64), start[:-1].copy()
-        for t in range(c0.shape[0]):
-            for x in range(c0[t, 0], c1[t, 0] + 1):
-                for y in range(c0[t, 1], c1[t, 1] + 1):
-                    for z in range(c0[t, 2], c1[t, 2] + 1):
-                        c = (x * dims[1] + y) * dims[2] + z
-                        if pass_ == 0:
-                            cnt[c + 1] += 1
-                        else:
-                            items[fill[c]] = t
-                            fill[c] += 1
-    return start, items
-
-
-@nb.njit(parallel=True, cache=True)
-def _grid_pairs(V, F, lo, hi, c0, QV, QF, rows, qc0, qc1, dims, start, items, K):
-    """For each query face QF[rows[r]]: indexed faces it meets (first K) and how many."""
-    counts = np.zeros(rows.shape[0], np.int64)
-    out = np.full((rows.shape[0], K), -1, np.int64)
-    for r in nb.prange(rows.shape[0]):
-        t = rows[r]
-        a, b, c = QV[QF[t, 0]], QV[QF[t, 1]], QV[QF[t, 2]]
-        tlo, thi = np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
-        for x in range(qc0[r, 0], qc1[r, 0] + 1):
-            for y in range(qc0[r, 1], qc1[r, 1] + 1):
-                for z in range(qc0[r, 2], qc1[r, 2] + 1):
-                    cc = (x * dims[1] + y) * dims[2] + z
-                    for m in range(start[cc], start[cc + 1]):
-                        s = items[m]
-                        # boxes overlap, and each pair is tested once: in the lowest shared cell
-                        if (lo[s, 0] > thi[0] or lo[s, 1] > thi[1] or lo[s, 2] > thi[2]
-                                or hi[s, 0] < tlo[0] or hi[s, 1] < tlo[1] or hi[s, 2] < tlo[2]
-                                or x != max(qc0[r, 0], c0[s, 0]) or y != max(qc0[r, 1], c0[s, 1])
-                                or z != max(qc0[r, 2], c0[s, 2])):
-                            continue
-                        if _tri_tri(a, b, c, V[F[s, 0]], V[F[s, 1]], V[F[s, 2]]):
-                            if counts[r] < K:
-                                out[r, counts[r]] = s
-                            counts[r] += 1
-    return counts, out
-
-
-@nb.njit(parallel=True, cache=True)
-def _winding(V, F, P, c, start, items):
-    """Winding number of the closed mesh (V, F) at P: signed crossings of the ray +z.
-
-    c (n,) is each point's xy column (-1: outside the grid). Ties (the ray through an edge or
-    vertex) are broken by a symbolic shift of the point by (eps, eps^2); each edge function is
-    evaluated in the edge's canonical (low index first) direction, so the two faces sharing an
-    edge see bit-identical values and a crossing counts once (or cancels, at silhouettes).
-    """
-    out = np.zeros(P.shape[0])
-    for r in nb.prange(P.shape[0]):
-        px, py, pz = P[r, 0], P[r, 1], P[r, 2]
-        e = np.empty(3)
-        for m in range(start[c[r]], start[c[r] + 1]) if c[r] >= 0 else range(0):
-            f, s = items[m], 0
-            for k in range(3):
-                a, b = F[f, k], F[f, (k + 1) % 3]
-                u, v = (a, b) if a < b else (b, a)
-                dx, dy = V[v, 0] - V[u, 0], V[v, 1] - V[u, 1]
-                E = dx * (py - V[u, 1]) - dy * (px - V[u, 0])
-                sg = (1 if E > 0 else -1) if E != 0 else ((1 if dy < 0 else -1) if dy != 0
-                                                          else (1 if dx > 0 else -1))
-                e[k], sg = (E, sg) if u == a else (-E, -sg)
-                if k > 0 and sg != s:
-                    s = 0
-                    break
-                s = sg
-            tot = e[0] + e[1] + e[2]
-            if s == 0 or tot == 0:
-                continue
-            # edge k's function is the barycentric weight of the opposite corner (k + 2) % 3
-            z = (e[0] * V[F[f, 2], 2] + e[1] * V[F[f, 0], 2] + e[2] * V[F[f, 1], 2]) / tot
-            if z > pz:
-                out[r] += s
-    return out
-
-
-@nb.njit(cache=True, inline="always")
-def _dot(u, v):
-    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
-
-
-@nb.njit(cache=True)
-def _seg_d2(p, a, b):
-    ab, ap = b - a, p - a
-    r = ap - min(max(_dot(ap, ab) / max(_dot(ab, ab), 1e-300), 0.0), 1.0) * ab
-    return _dot(r, r)
-
-
-@nb.njit(cache=True)
-def _pt_tri(p, a, b, c):
-    """Distance from p to triangle abc: to its plane if p projects inside, else to an edge."""
-    n = np.cross(b - a, c - a)
-    s, nn = _dot(p - a, n), _dot(n, n)
-    q = p - s / max(nn, 1e-300) * n
-    if nn > 0 and (_dot(np.cross(b - a, q - a), n) >= 0 and _dot(np.cross(c - b, q - b), n) >= 0
-                   and _dot(np.cross(a - c, q - c), n) >= 0):
-        return abs(s) / np.sqrt(nn)
-    return np.sqrt(min(_seg_d2(p, a, b), _seg_d2(p, b, c), _seg_d2(p, c, a)))
-
-
-@nb.njit(parallel=True, cache=True)
-def _nearest(V, F, P, cand):
-    """Among candidate faces cand (n, k) (-1 = none), the closest to P (n, 3), and distance."""
-    best = np.full(P.shape[0], -1, np.int64)
-    dist = np.full(P.shape[0], np.inf)
-    for r in nb.prange(P.shape[0]):
-        for k in range(cand.shape[1]):
-            f = cand[r, k]
-            if f >= 0:
-                d = _pt_tri(P[r], V[F[f, 0]], V[F[f, 1]], V[F[f, 2]])
-                if d < dist[r]:
-                    best[r], dist[r] = f, d
-    return best, dist
-
-
-class _Grid:
-    """Uniform grid over the bounding boxes of the faces of one mesh (``planar``: xy columns)."""
-
-    def __init__(self, V: np.ndarray, F: np.ndarray, planar: bool = False, cell: float = 1.0):
-        self.V, self.F = np.ascontiguousarray(V, dtype=np.float64), np.asarray(F, np.int64)
-        tri = self.V[self.F]
-        self.lo, self.hi = tri.min(axis=1), tri.max(axis=1)
-        self.o, top = self.lo.min(axis=0), self.hi.max(axis=0)
-        h = max(float((self.hi - self.lo).max(axis=1).mean()) * cell, 1e-12)
-        while np.prod(np.ceil((top - self.o) / h)[: 2 if planar else 3]) > 4e6:
-            h *= 1.5  # cap the cell count for meshes with a few huge faces
-        self.h = np.array([h, h, 1e300 if planar else h])  # planar: one cell in z
-        self.dims = np.maximum(np.ceil((top - self.o) / self.h).astype(np.int64), 1)
-        self.c0 = self.cells(self.lo)
-        self.start, self.items = _grid_build(self.c0, self.cells(self.hi), self.dims)
-
-    def cells(self, p):
-        return np.clip(np.floor((p - self.o) / self.h), 0, self.dims - 1).astype(np.int64)
-
-    def pairs(self, QV: np.ndarray, QF: np.ndarray, rows=None) -> np.ndarray:
-        """(k, 2) [query face, indexed face] of meeting triangles (query faces ``rows``)."""
-        QV, QF = np.ascontiguousarray(QV, dtype=np.float64), np.asarray(QF, np.int64)
-        rows = np.arange(len(QF)) if rows is None else np.asarray(rows, np.int64)
-        tri = QV[QF[rows]]
-        args = (self.V, self.F, self.lo, self.hi, self.c0, QV, QF)
-        grid = (self.dims, self.start, self.items)
-        qc = (self.cells(tri.min(axis=1)), self.cells(tri.max(axis=1)))
-        counts, hits = _grid_pairs(*args, rows, *qc, *grid, 16)
-        over = np.flatnonzero(counts > 16)  # rare: a face crossing many others; redo those
-        if len(over):
-            wide = np.full((len(rows), int(counts.max())), -1, np.int64)
-            wide[:, :16] = hits
-            wide[over] = _grid_pairs(*args, rows[over], qc[0][over], qc[1][over], *grid,
-                                     int(counts.max()))[1]
-            hits = wide
-        q, k = np.nonzero(hits >= 0)
-        return np.stack([rows[q], hits[q, k]], axis=1).astype(np.int64)
-
-    def update_pairs(self, old, QV, QF, moved):
-        """pairs(QV, QF) after only the query vertices ``moved`` (bool) changed."""
-        dirty = moved[QF].any(axis=1)
-        return np.concatenate([old[~dirty[old[:, 0]]], self.pairs(QV, QF, np.flatnonzero(dirty))])
-
-    def winding(self, P: np.ndarray) -> np.ndarray:
-        P = np.ascontiguousarray(P, dtype=np.float64)
-        ij = np.floor((P[:, :2] - self.o[:2]) / self.h[:2]).astype(np.int64)
-        ok = (ij >= 0).all(axis=1) & (ij < self.dims[:2]).all(axis=1)
-        c = np.where(ok, ij[:, 0] * self.dims[1] + ij[:, 1], -1)
-        return _winding(self.V, self.F, P, c, self.start, self.items)
-
-
-# ---------------------------------------------------------------------------------------------
-# public detection API
-
-
-def mesh_intersections(V1, F1, V2, F2) -> np.ndarray:
-    """(k, 2) int64 pairs [face of mesh 1, face of mesh 2] of meeting triangles, sorted.
-
-    Grid over mesh 1's face boxes, queried with mesh 2's faces; O(F) for meshes with bounded
-    triangle sizes. Faces of one mesh are never tested against each other.
-    """
-    p = _Grid(V1, F1).pairs(V2, F2)[:, ::-1]
-    return p[np.lexsort((p[:, 1], p[:, 0]))]
-
-
-def winding_number(V, F, P) -> np.ndarray:
-    """(n,) winding number of the closed, outward-oriented mesh (V, F) at points P (n, 3)."""
-    return _Grid(V, F, planar=True, cell=0.5).winding(P)
+#: Candidate faces (nearest centroids) of the exact nearest-face search against a layer.
+NEAREST_K = 12
 
 
 def _inputs(skin, wrap, template: Template):
@@ -361,15 +86,8 @@ def wrap_outside_skin(skin, wrap, template: Template) -> np.ndarray:
 def wrap_clearance(skin, wrap, template: Template) -> np.ndarray:
     """(n,) signed distance (metres) of each wrap vertex to the skin, negative inside."""
     skin, wrap, _, _ = _inputs(skin, wrap, template)
-    dist = _nearest_faces(skin, template.skin_faces, wrap)[1]
+    dist = NearestFaces(skin, template.skin_faces, k=NEAREST_K).closest(wrap)[3]
     return np.where(winding_number(skin, template.skin_faces, wrap) > 0.5, -dist, dist)
-
-
-def _nearest_faces(V, F, P, tree=None, k=12):
-    """Closest face of (V, F) to each point, among the k faces with the nearest centroids."""
-    tree = tree if tree is not None else cKDTree(V[F].mean(axis=1))
-    _, cand = tree.query(P, k=k)
-    return _nearest(V, F, np.ascontiguousarray(P), cand.astype(np.int64))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -398,16 +116,13 @@ def _grow(adj: sp.csr_matrix, mask: np.ndarray, rings: int) -> np.ndarray:
     return mask
 
 
-class CollisionResolver:
-    """Resolve skin / skeleton-wrap intersections (paper section 5.2, Eq. 7-10).
+MODES = ("paper", "viewer")
 
-    Built once per template; :meth:`resolve_wrap` moves the cut wrap beneath the fixed skin,
-    :meth:`resolve_skin` the skin above the fixed wrap. Each outer iteration detects, grows C
-    by ``rings``, gives each vertex of C a plane of the fixed layer, factorises once, runs
-    ``inner`` local/global iterations and sets the rest Laplacian to the solution.
 
-    Parameters
-    ----------
+@dataclass(frozen=True)
+class CollisionConfig:
+    """Every option of :class:`CollisionResolver` (paper section 5.2, Eq. 7-10).
+
     margin : clearance the projection pi_S targets, metres (paper: 2.5 mm)
     w_coll : collision weight (paper: 50)
     max_outer, inner : outer and local/global iterations (viewer: 30 and 5)
@@ -433,19 +148,60 @@ class CollisionResolver:
         within ~10 cm), the rest stays put; ``None`` solves for the whole layer.
     """
 
-    def __init__(self, template: Template, margin: float = 0.0025, w_coll: float = 50.0,
-                 max_outer: int = 30, inner: int = 5, mode: str = "paper",
-                 normalize: bool = False, w_lock: float = 100.0, rings: int = 2,
-                 check_outside: bool = True, settle: float | bool = True,
-                 active_rings: int | None = 15):
-        if mode not in ("paper", "viewer"):
-            raise ValueError(f"unknown mode {mode!r} (use 'paper' or 'viewer')")
-        self.template, self.margin, self.w_coll = template, float(margin), float(w_coll)
-        self.max_outer, self.inner, self.mode = int(max_outer), int(inner), mode
-        self.normalize, self.w_lock, self.rings = bool(normalize), float(w_lock), int(rings)
-        self.check_outside, self.active_rings = bool(check_outside), active_rings
-        self.settle = ((None if mode == "viewer" else 0.0005) if settle is True
-                       else None if settle is False else float(settle))
+    margin: float = 0.0025
+    w_coll: float = 50.0
+    max_outer: int = 30
+    inner: int = 5
+    mode: str = "paper"
+    normalize: bool = False
+    w_lock: float = 100.0
+    rings: int = 2
+    check_outside: bool = True
+    settle: float | bool = True
+    active_rings: int | None = 15
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"unknown mode {self.mode!r} (use 'paper' or 'viewer')")
+        if self.margin < 0 or self.max_outer < 0 or self.inner < 1 or self.rings < 0:
+            raise ValueError("margin, max_outer and rings must be >= 0 and inner >= 1")
+
+    def replace(self, **changes) -> "CollisionConfig":
+        """A copy with the given fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def settle_depth(self) -> float | None:
+        """The settle tolerance in metres, or None when the resolve stops at "no crossing"."""
+        if self.settle is True:
+            return None if self.mode == "viewer" else 0.0005
+        return None if self.settle is False else float(self.settle)
+
+
+class CollisionResolver:
+    """Resolve skin / skeleton-wrap intersections (paper section 5.2, Eq. 7-10).
+
+    Built once per template; :meth:`resolve_wrap` moves the cut wrap beneath the fixed skin,
+    :meth:`resolve_skin` the skin above the fixed wrap. Each outer iteration detects, grows C
+    by ``rings``, gives each vertex of C a plane of the fixed layer, factorises once, runs
+    ``inner`` local/global iterations and sets the rest Laplacian to the solution.
+
+    Parameters
+    ----------
+    template : the template (triangulations, locked sets, E)
+    config : a :class:`CollisionConfig` (default: the paper's settings)
+    **options : fields of :class:`CollisionConfig` that override ``config``
+    """
+
+    def __init__(self, template: Template, config: CollisionConfig | None = None, **options):
+        cfg = dataclasses.replace(config or CollisionConfig(), **options)
+        self.template, self.config = template, cfg
+        self.margin, self.w_coll = float(cfg.margin), float(cfg.w_coll)
+        self.max_outer, self.inner, self.mode = int(cfg.max_outer), int(cfg.inner), cfg.mode
+        self.normalize, self.w_lock, self.rings = bool(cfg.normalize), float(cfg.w_lock), \
+            int(cfg.rings)
+        self.check_outside, self.active_rings = bool(cfg.check_outside), cfg.active_rings
+        self.settle = cfg.settle_depth
         t = template
         soft = t.full_to_cut[t.locked]
         self._wrap_side = dict(faces=t.wrap_faces, hard=np.zeros(N_WRAP, bool),
@@ -462,7 +218,7 @@ class CollisionResolver:
         touched. Outside check: the skin's winding number at the wrap vertices.
         """
         lay, t = Layers(wrap, skin), self.template
-        check = _Grid(lay.skin, t.skin_faces, planar=True, cell=0.5)
+        check = TriangleGrid(lay.skin, t.skin_faces, planar=True, cell=0.5)
         return self._resolve(self._wrap_side, lay.wrap, lay.skin, t.skin_faces, +1.0,
                              lambda x: check.winding(x) < 0.5)
 
@@ -474,7 +230,7 @@ class CollisionResolver:
         the new skin (23752, 3) and a :class:`CollisionReport`; the wrap is not touched.
         """
         lay, t = Layers(wrap, skin), self.template
-        check = _Grid(lay.full_wrap(t, shrink=True), t.skin_faces, planar=True, cell=0.5)
+        check = TriangleGrid(lay.full_wrap(t, shrink=True), t.skin_faces, planar=True, cell=0.5)
         return self._resolve(self._skin_side, lay.skin, lay.wrap, t.wrap_faces, -1.0,
                              lambda x: check.winding(x) > 0.5)
 
@@ -483,7 +239,7 @@ class CollisionResolver:
         t0 = time.perf_counter()
         faces, hard, adj = side["faces"], side["hard"], side["adj"]
         n, viewer = len(x_bar), self.mode == "viewer"
-        grid, tree = _Grid(fixed_v, fixed_f), cKDTree(fixed_v[fixed_f].mean(axis=1))
+        grid, near = TriangleGrid(fixed_v, fixed_f), NearestFaces(fixed_v, fixed_f, k=NEAREST_K)
         # outward normal of the fixed layer turned towards its "wrong side": the wrap must
         # stay beneath the skin (+n), the skin above the wrap (-n)
         fixed_n = sign * face_normals(fixed_v, fixed_f)
@@ -491,8 +247,7 @@ class CollisionResolver:
         # barycentric areas A_i): normal matrix Lc M^-1 Lc. The operator stays the decoded
         # layer's (it moves by millimetres); its rest Laplacian is refreshed every iteration.
         Lc = cotan_laplacian(x_bar, faces)
-        fa = 0.5 * np.linalg.norm(face_normals(x_bar, faces, normalize=False), axis=1)
-        area = np.maximum(np.bincount(faces.ravel(), np.repeat(fa / 3, 3), minlength=n), 1e-12)
+        area = np.maximum(vertex_areas(x_bar, faces), 1e-12)
         Minv = sp.diags(1.0 / area)
         B = (Lc @ Minv @ Lc).tocsr()
         x = x_bar.copy()
@@ -501,7 +256,8 @@ class CollisionResolver:
         w_close[side["soft"]] = self.w_lock
         lo, hi = (0.9, 1.1) if viewer else (1.0, 1.0)
         act = np.ones(n, bool)  # vertices that may have moved since the last check
-        pairs, out, c_idx, counts0 = np.zeros((0, 2), np.int64), np.zeros(n, bool), None, None
+        pairs, out, counts0 = np.zeros((0, 2), np.int64), np.zeros(n, bool), None
+        c_idx = q_pt = q_n = None  # C of the last solve and the pi_S planes it targeted
         for it in range(self.max_outer + 1):
             # detect; only faces / vertices of the last active set can have changed
             pairs = grid.update_pairs(pairs, x, faces, act)  # [moving face, fixed face]
@@ -512,7 +268,8 @@ class CollisionResolver:
             coll = (coll | out) & ~hard
             counts = (len(pairs), int(out.sum()))
             counts0, resolved = counts0 or counts, not coll.any()
-            if self.settle is not None and c_idx is not None:  # C still short of the margin
+            if self.settle is not None and c_idx is not None:
+                # C of the last solve still short of the margin beneath the planes it targeted
                 d = np.einsum("ij,ij->i", x[c_idx] - q_pt, q_n)
                 coll[c_idx[(d > self.settle - self.margin) & q_n.any(axis=1)]] = True
             if not coll.any() or it == self.max_outer:
@@ -522,7 +279,7 @@ class CollisionResolver:
             in_c = grown if viewer else (in_c | grown)
             c_idx = np.flatnonzero(in_c)
             q_pt, q_n = self._planes(x, c_idx, coll, pairs, faces, fixed_v, fixed_f, fixed_n,
-                                     tree, side["corr"], sign)
+                                     near, side["corr"], sign)
             # q_i: weight of |x_i - y_i|^2 in the normal equations (Eq. 7, 9, 10)
             if viewer:  # ShapeOp: every constraint w/2 |.|^2, like E_reg's 1/2
                 q, target = w_close.copy(), x.copy()
@@ -558,7 +315,7 @@ class CollisionResolver:
             vertices_moved=int((disp > 1e-5).sum()), max_displacement_mm=float(disp.max() * 1e3),
             seconds=time.perf_counter() - t0, converged=resolved)
 
-    def _planes(self, x, c_idx, coll, pairs, faces, fixed_v, fixed_f, fixed_n, tree, corr, sign):
+    def _planes(self, x, c_idx, coll, pairs, faces, fixed_v, fixed_f, fixed_n, near, corr, sign):
         """(point, unit wrong-side normal) of the pi_S plane of every vertex of C."""
         if self.mode == "viewer":
             # plane through the fixed layer's corresponding vertex, normal of the wrap; grown
@@ -569,10 +326,10 @@ class CollisionResolver:
         # paper: a vertex of a crossing face takes the nearest fixed face it crosses, any other
         # vertex of C (outside by the winding check, or grown) the nearest fixed face
         face = np.zeros(len(x), np.int64)
-        face[c_idx] = _nearest_faces(fixed_v, fixed_f, x[c_idx], tree)[0]
+        face[c_idx] = near.closest(x[c_idx])[0]
         if len(pairs):
             v, ff = faces[pairs[:, 0]].ravel(), np.repeat(pairs[:, 1], 3)
-            dist = _nearest(fixed_v, fixed_f, np.ascontiguousarray(x[v]), ff[:, None])[1]
+            dist = closest_on_faces(fixed_v, fixed_f, x[v], ff[:, None])[2]
             order = np.lexsort((dist, v))  # per vertex its nearest crossed face first
             v, ff = v[order], ff[order]
             first = np.r_[True, v[1:] != v[:-1]]

@@ -48,9 +48,10 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from ..cache import cache_path
-from ..mesh.decimate import _collapse, _quadrics, _select_level
-from ..mesh.geometry import vertex_normals
 from ..core.io import atomic_path
+from ..mesh.closest import closest_weights
+from ..mesh.decimate import collapse, quadrics, select_level
+from ..mesh.geometry import vertex_normals
 
 ALGO_VERSION = "hierarchy-1"
 
@@ -79,6 +80,11 @@ class HierarchyConfig:
     repairs: int = 30
     max_error: float = 0.04
     coverage_slack: float = 0.1
+
+    def collapse_options(self) -> dict:
+        """The :func:`~tailorme.mesh.decimate.collapse` options of this config."""
+        return dict(alpha=self.alpha, min_normal_cos=self.min_normal_cos,
+                    max_valence=self.max_valence)
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
@@ -164,76 +170,7 @@ class Hierarchy:
 
 
 # --------------------------------------------------------------------------------------------
-# up-sampling weights and spirals
-
-
-def closest_point_weights(P: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray):
-    """Barycentric weights (k, 3) of the closest point of triangle (A, B, C) to P, and dist^2."""
-    ab, ac, ap = B - A, C - A, P - A
-    dot = lambda x, y: np.einsum("ij,ij->i", x, y)  # noqa: E731
-    d1, d2 = dot(ab, ap), dot(ac, ap)
-    bp, cp = P - B, P - C
-    d3, d4, d5, d6 = dot(ab, bp), dot(ac, bp), dot(ab, cp), dot(ac, cp)
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        den = va + vb + vc
-        v_in, w_in = vb / den, vc / den
-        t_ab = d1 / (d1 - d3)
-        t_ac = d2 / (d2 - d6)
-        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-    k = len(P)
-    w = np.stack([1 - v_in - w_in, v_in, w_in], axis=1)
-    cases = [  # later cases win (Ericson's order, vertex regions last)
-        ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), lambda: np.stack([0 * t_bc, 1 - t_bc, t_bc], 1)),
-        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), lambda: np.stack([1 - t_ac, 0 * t_ac, t_ac], 1)),
-        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), lambda: np.stack([1 - t_ab, t_ab, 0 * t_ab], 1)),
-        ((d6 >= 0) & (d5 <= d6), lambda: np.tile([0.0, 0.0, 1.0], (k, 1))),
-        ((d3 >= 0) & (d4 <= d3), lambda: np.tile([0.0, 1.0, 0.0], (k, 1))),
-        ((d1 <= 0) & (d2 <= 0), lambda: np.tile([1.0, 0.0, 0.0], (k, 1))),
-    ]
-    for mask, val in cases:
-        if mask.any():
-            w[mask] = val()[mask]
-    w = np.nan_to_num(w, nan=1.0 / 3)
-    q = w[:, :1] * A + w[:, 1:2] * B + w[:, 2:] * C
-    return w, np.einsum("ij,ij->i", P - q, P - q)
-
-
-def _up_weights(Pf: np.ndarray, Vc: np.ndarray, Fc: np.ndarray, kept: np.ndarray, k: int = 24):
-    """(n_f, 3) indices into Vc and weights of the closest coarse triangle for each fine point."""
-    nf, m = len(Pf), len(Fc)
-    if nf * m <= 2_000_000:
-        cand = np.broadcast_to(np.arange(m), (nf, m))
-    else:
-        cen = Vc[Fc].mean(axis=1)
-        _, c1 = cKDTree(cen).query(Pf, k=min(k, m))
-        # plus every triangle around the 4 nearest coarse vertices (padded vertex -> face table)
-        vv, ft = Fc.ravel(), np.repeat(np.arange(m), 3)
-        order = np.argsort(vv, kind="stable")
-        cnt = np.bincount(vv, minlength=len(Vc))
-        start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-        table = np.zeros((len(Vc), max(int(cnt.max()), 1)), dtype=np.int64)
-        table[:] = ft[order][np.minimum(start, len(order) - 1)][:, None]
-        table[vv[order], np.arange(len(order)) - start[vv[order]]] = ft[order]
-        _, nv = cKDTree(Vc).query(Pf, k=min(4, len(Vc)))
-        c2 = table[nv.reshape(nf, -1)].reshape(nf, -1)
-        cand = np.concatenate([c1, c2], axis=1)
-    c = cand.shape[1]
-    best = np.zeros(nf, dtype=np.int64)
-    chunk = max(1, 400_000 // c)
-    for s in range(0, nf, chunk):
-        cs = np.ascontiguousarray(cand[s:s + chunk])
-        f = Fc[cs.ravel()]
-        _, dj = closest_point_weights(np.repeat(Pf[s:s + chunk], c, axis=0),
-                                      Vc[f[:, 0]], Vc[f[:, 1]], Vc[f[:, 2]])
-        best[s:s + chunk] = cs[np.arange(len(cs)), np.argmin(dj.reshape(-1, c), axis=1)]
-    idx = Fc[best]
-    w, _ = closest_point_weights(Pf, Vc[idx[:, 0]], Vc[idx[:, 1]], Vc[idx[:, 2]])
-    # kept vertices are exactly themselves (so that D @ U = I)
-    fine_of = np.arange(nf)[kept]
-    idx[fine_of] = np.arange(len(kept))[:, None]
-    w[fine_of] = [1.0, 0.0, 0.0]
-    return idx, w
+# spirals
 
 
 def spirals(V: np.ndarray, F: np.ndarray, length: int = 9) -> np.ndarray:
@@ -310,15 +247,17 @@ def build_layered(layers: Sequence[tuple[np.ndarray, np.ndarray]], names: Sequen
     keep = [[np.arange(len(V))] for V, _ in layers]   # level -> level-0 indices, per layer
     faces = [[F] for _, F in layers]
     for k, (V0, F0) in enumerate(layers):
-        Q, A = _quadrics(V0, F0, cfg.boundary_weight)
+        Q, A = quadrics(V0, F0, cfg.boundary_weight)
         R = np.zeros(len(V0))
         for l in range(1, L + 1):
             cur, fc = keep[k][-1], faces[k][-1]
-            args = (V0[cur], fc, Q, A, R, int(sizes[l, k]), cfg)
+            args = (V0[cur], fc, Q, A, R, int(sizes[l, k]))
             if l > L - cfg.fps_levels:
-                kp, fc, Q, A, R = _select_level(V0, *args)
+                kp, fc, Q, A, R, _ = select_level(V0, *args, **cfg.collapse_options(),
+                                                  repairs=cfg.repairs, max_error=cfg.max_error,
+                                                  coverage_slack=cfg.coverage_slack)
             else:
-                kp, fc, Q, A, R, _ = _collapse(*args)
+                kp, fc, Q, A, R, _ = collapse(*args, **cfg.collapse_options())
             keep[k].append(cur[kp])
             faces[k].append(fc)
     verts, spir, down, up_i, up_w = [], [], [], [], []
@@ -334,8 +273,8 @@ def build_layered(layers: Sequence[tuple[np.ndarray, np.ndarray]], names: Sequen
         for k in range(len(layers)):
             pos = np.searchsorted(keep[k][l - 1], keep[k][l])
             d.append(pos + op[k])
-            i, w = _up_weights(verts[l - 1][op[k]:op[k + 1]], verts[l][o[k]:o[k + 1]],
-                               faces[k][l], pos)
+            i, w = closest_weights(verts[l - 1][op[k]:op[k + 1]], verts[l][o[k]:o[k + 1]],
+                                   faces[k][l], vertex_of=pos)
             ui.append(i + o[k])
             uw.append(w)
         down.append(np.concatenate(d))
@@ -447,18 +386,3 @@ def roundtrip_errors(h: Hierarchy, x: np.ndarray | None = None) -> dict:
             dist, _ = cKDTree(xl[sl]).query(x[s0])
             out["coverage"][lev][name] = _stats(dist)
     return out
-
-
-def format_errors(errs: dict) -> str:
-    lines = []
-    for kind, per in errs.items():
-        for lev, layers in per.items():
-            parts = [f"{n} {v['mean_mm']:.1f}/{v['max_mm']:.1f}" for n, v in layers.items()]
-            lines.append(f"{kind:9s} level {lev}: " + ", ".join(parts) + " mm (mean/max)")
-    return "\n".join(lines)
-
-
-def summary(h: Hierarchy) -> str:
-    rows = [f"level {l}: " + " + ".join(f"{n} {s}" for n, s in zip(h.layer_names, h.sizes[l]))
-            + f" = {h.sizes[l].sum()}" for l in range(len(h.sizes))]
-    return "\n".join(rows)

@@ -1,29 +1,47 @@
-"""Quadric edge-collapse decimation for the mesh hierarchy (:mod:`tailorme.learn.hierarchy`).
+"""Quadric half-edge-collapse decimation (Garland-Heckbert), as CoMA's mesh down-sampling.
 
 Garland-Heckbert quadrics with boundary planes; collapses never change the topology or flip a
-face, boundary vertices move only along their own loop, and the coarse levels keep chosen
-vertices (farthest-point coverage) so thin parts such as the wrap's limbs survive. The kept
-vertices are a subset of the fine ones, which gives CoMA's selection down-sampling.
+face, boundary vertices move only along their own loop, and :func:`select_level` keeps chosen
+vertices (farthest-point coverage) so thin parts such as a body's limbs survive. A half-edge
+collapse keeps the surviving vertex at its original position, so the kept vertices are a
+subset of the fine ones (selection down-sampling; :mod:`tailorme.learn.hierarchy` builds the
+network's pooling on it). Vertices (n, 3) float, faces (m, 3) int, consistently oriented.
+
+Quadric state carried from level to level: ``Q`` (n, 10) the upper triangle of each vertex's
+4x4 plane quadric, ``A`` (n,) the area it stands for, ``R`` (n,) a bound of the radius of the
+region it stands for (0 at the input).
 """
 
 from __future__ import annotations
 
 import heapq
 import math
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from ..learn.hierarchy import HierarchyConfig
+from .closest import closest_weights
 
 
+class Level(NamedTuple):
+    """A decimated mesh: ``keep`` (k,) sorted indices of the kept input vertices, ``faces``
+    (m', 3) renumbered to ``keep``, the quadric state ``Q`` (k, 10), ``A`` (k,), ``R`` (k,) of
+    the kept vertices, and ``ok``: every protected vertex survived (and no other was kept)."""
 
-def _quadrics(V: np.ndarray, F: np.ndarray, boundary_weight: float):
-    """Per-vertex area-weighted plane quadrics (n, 10) (+ boundary planes), vertex areas (n,)."""
+    keep: np.ndarray
+    faces: np.ndarray
+    Q: np.ndarray
+    A: np.ndarray
+    R: np.ndarray
+    ok: bool
+
+
+def quadrics(V: np.ndarray, F: np.ndarray, boundary_weight: float = 10.0):
+    """Per-vertex area-weighted plane quadrics Q (n, 10) (+ boundary planes: through each
+    boundary edge, perpendicular to its face, weighted by ``boundary_weight`` times the squared
+    edge length) and vertex areas A (n,)."""
     n = len(V)
     a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
     nrm = np.cross(b - a, c - a)
@@ -54,19 +72,22 @@ def _quadrics(V: np.ndarray, F: np.ndarray, boundary_weight: float):
     return Q, A
 
 
-def _collapse(V: np.ndarray, F: np.ndarray, Q: np.ndarray, A: np.ndarray, R: np.ndarray,
-              target: int, cfg: HierarchyConfig, protected: set | None = None):
-    """Half-edge collapses on the mesh (V, F) until ``target`` vertices remain.
+def collapse(V: np.ndarray, F: np.ndarray, Q: np.ndarray, A: np.ndarray, R: np.ndarray,
+             target: int, alpha: float = 0.02, min_normal_cos: float = 0.2,
+             max_valence: int = 14, protected=None) -> Level:
+    """Half-edge collapses on the mesh (V (n, 3), F (m, 3)) until ``target`` vertices remain.
 
-    ``Q`` (n, 10) quadrics, ``A`` (n,) areas and ``R`` (n,) cluster radii are carried from the
-    finer levels. Vertices in ``protected`` are never removed (if that gets stuck, the normal
-    and valence guards are loosened, then the protection is dropped). Returns ``(keep (sorted
-    local indices), faces renumbered to keep, Q, A, R of the kept vertices, ok)`` where ``ok``
-    says that exactly the protected set survived.
+    ``Q``, ``A``, ``R``: the quadric state (module docstring; :func:`quadrics` and zeros at the
+    input). The cheapest collapse first: area-normalised quadric error plus ``alpha`` r^2 (r the
+    radius bound, both m^2). A collapse is illegal if it changes the topology (link condition),
+    turns a face by more than acos(``min_normal_cos``), leaves a vertex of valence above
+    ``max_valence``, or moves a boundary vertex off its boundary edge. Vertices in
+    ``protected`` (a set of indices) are never removed; if that gets stuck, the normal and
+    valence guards are loosened, then the protection is dropped (``ok`` False).
     """
     n = len(V)
     bnd = np.zeros(n, dtype=bool)
-    for loop in _boundary_loops(F):
+    for loop in boundary_loops(F):
         bnd[loop] = True
     bnd = bnd.tolist()
     Q, A, R, P = Q.tolist(), A.tolist(), R.tolist(), V.tolist()
@@ -79,8 +100,7 @@ def _collapse(V: np.ndarray, F: np.ndarray, Q: np.ndarray, A: np.ndarray, R: np.
         nbr[a].update((b, c)), nbr[b].update((a, c)), nbr[c].update((a, b))
     alive = [True] * n
     ver = [0] * n
-    alpha = cfg.alpha
-    relax = [cfg.min_normal_cos, cfg.max_valence]
+    relax = [min_normal_cos, max_valence]
     protected = set(protected or ())
     ok = True
 
@@ -190,11 +210,23 @@ def _collapse(V: np.ndarray, F: np.ndarray, Q: np.ndarray, A: np.ndarray, R: np.
     remap = np.full(n, -1, dtype=np.int64)
     remap[keep] = np.arange(len(keep))
     fl = np.asarray([f for f, a in zip(faces, falive) if a], dtype=np.int64).reshape(-1, 3)
-    return keep, remap[fl], np.asarray(Q)[keep], np.asarray(A)[keep], np.asarray(R)[keep], ok
+    return Level(keep, remap[fl], np.asarray(Q)[keep], np.asarray(A)[keep], np.asarray(R)[keep],
+                 ok)
 
 
-def _boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
-    """Vertex sets of the boundary loops (connected components of the boundary edges)."""
+def decimate(V: np.ndarray, F: np.ndarray, target: int, boundary_weight: float = 10.0,
+             **options) -> Level:
+    """The mesh (V (n, 3), F (m, 3)) collapsed to ``target`` vertices in one go (quadrics from
+    the input, ``options`` as :func:`collapse`). A closed genus-0 mesh then has
+    2 target - 4 faces (Euler)."""
+    V, F = np.asarray(V, dtype=np.float64), np.asarray(F, dtype=np.int64)
+    Q, A = quadrics(V, F, boundary_weight)
+    return collapse(V, F, Q, A, np.zeros(len(V)), int(target), **options)
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """Vertex sets (arrays of indices) of the boundary loops of the mesh ``faces`` (m, 3):
+    the connected components of the edges that belong to one face only."""
     from scipy.sparse.csgraph import connected_components
 
     e = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
@@ -219,7 +251,7 @@ def _select_fps(V0: np.ndarray, X: np.ndarray, faces: np.ndarray, k: int,
     local indices (seeds first) and the number of seeds.
     """
     seeds: list[int] = []
-    for loop in _boundary_loops(faces):  # 3 spread vertices: first, farthest, farthest from both
+    for loop in boundary_loops(faces):  # 3 spread vertices: first, farthest, farthest from both
         pick = [0]
         while len(pick) < min(3, len(loop)):
             d = np.linalg.norm(X[loop][:, None] - X[loop[pick]][None], axis=2).min(axis=1)
@@ -261,27 +293,32 @@ def _select_fps(V0: np.ndarray, X: np.ndarray, faces: np.ndarray, k: int,
     return chosen, fixed
 
 
-def _select_level(V0, V, F, Q, A, R, target, cfg: HierarchyConfig):
-    """A coverage-driven coarse level: k-centre selection, then only the others collapse.
+def select_level(V0: np.ndarray, V: np.ndarray, F: np.ndarray, Q: np.ndarray, A: np.ndarray,
+                 R: np.ndarray, target: int, alpha: float = 0.02, min_normal_cos: float = 0.2,
+                 max_valence: int = 14, repairs: int = 30, max_error: float = 0.04,
+                 coverage_slack: float = 0.1) -> Level:
+    """A coverage-driven coarse level of the mesh (V (n, 3), F (m, 3)) whose finest level is
+    V0 (n0, 3): a greedy k-centre selection of ``target`` vertices covering V0, then only the
+    others collapse (:func:`collapse` with the first three options).
 
-    Repair loop (``cfg.repairs`` rounds): while the worst projection error of the current
-    vertices onto the coarse mesh exceeds ``cfg.max_error``, the worst vertex joins the
-    selection and the most crowded selected vertex (closest to another) leaves; the best
-    (lowest worst-error) result is kept.
+    Repair loop (``repairs`` rounds): while the worst projection error of V onto the coarse
+    mesh (its closest-point weights, as up-sampling uses them) exceeds ``max_error`` (m), the
+    worst vertex joins the selection and the most crowded selected vertex (closest to
+    another) leaves, as long as the coverage radius of V0 grows by at most
+    ``coverage_slack``; the result with the lowest worst error is kept.
     """
-    from ..learn.hierarchy import _up_weights  # the hierarchy's own up-sampling measures the error
-
     sel, n_seeds = _select_fps(V0, V, F, target)
-    limit = cKDTree(V[sel]).query(V0)[0].max() * (1 + cfg.coverage_slack)
+    limit = cKDTree(V[sel]).query(V0)[0].max() * (1 + coverage_slack)
     best, tried = None, set()
-    for _ in range(cfg.repairs + 1):
-        res = _collapse(V, F, Q, A, R, target, cfg, protected=set(sel.tolist()))
-        keep, fc = res[0], res[1]
-        idx, w = _up_weights(V, V[keep], fc, keep)
+    for _ in range(repairs + 1):
+        res = collapse(V, F, Q, A, R, target, alpha, min_normal_cos, max_valence,
+                       protected=set(sel.tolist()))
+        keep, fc = res.keep, res.faces
+        idx, w = closest_weights(V, V[keep], fc, vertex_of=keep)
         err = np.linalg.norm(V - np.einsum("nk,nkc->nc", w, V[keep][idx]), axis=1)
         if best is None or err.max() < best[0]:
             best = (err.max(), res)
-        if err.max() <= cfg.max_error or not res[5]:
+        if err.max() <= max_error or not res.ok:
             break
         worst = int(np.argmax(err))
         if worst in sel:
@@ -300,7 +337,7 @@ def _select_level(V0, V, F, Q, A, R, target, cfg: HierarchyConfig):
         if swapped is None:
             break
         sel = swapped
-    return best[1][:5]
+    return best[1]
 
 
 def _normal(a, b, c):

@@ -1,17 +1,22 @@
-"""Small vectorised mesh operators shared by every stage (normals, adjacency, Laplacians).
+"""Small vectorised mesh operators shared by every stage: normals, areas, volumes, adjacency,
+Laplacians (uniform, cotangent) and edge-path distances.
 
-Shapes follow trimesh: ``vertices`` (n, 3) float, ``faces`` (m, 3) int. Batched variants take
-``(B, n, 3)``.
+Shapes follow trimesh: ``vertices`` (n, 3) float, ``faces`` (m, 3) int, outward-oriented
+(counter-clockwise seen from outside). Functions that say so also take batches ``(..., n, 3)``.
 """
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 import scipy.sparse as sp
 
+from . import kernels  # noqa: F401  (selects numba's threading layer before first use)
+
 
 def face_normals(vertices: np.ndarray, faces: np.ndarray, normalize: bool = True) -> np.ndarray:
-    """(..., m, 3) face normals (unit, or area-weighted x2 if ``normalize`` is False)."""
+    """(..., m, 3) face normals of (..., n, 3) vertices: unit, or (``normalize=False``) the
+    cross product of two edges (twice the face area in length)."""
     v = np.asarray(vertices)
     a, b, c = v[..., faces[:, 0], :], v[..., faces[:, 1], :], v[..., faces[:, 2], :]
     n = np.cross(b - a, c - a)
@@ -20,9 +25,31 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray, normalize: bool = True
     return n
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) angle-weighted unit vertex normals (as pmp's default)."""
-    v = np.asarray(vertices, dtype=np.float64)
+@nb.njit(parallel=True, cache=True)
+def _area_normals(V, F, out):  # pragma: no cover - compiled
+    """out[b, v] = normalised sum of the cross products of the faces around v, one body per
+    thread (summed corner by corner, k = 0, 1, 2 over all faces, as a scatter-add would)."""
+    for b in nb.prange(V.shape[0]):
+        fn = np.empty((F.shape[0], 3))
+        for f in range(F.shape[0]):
+            i, j, l = F[f, 0], F[f, 1], F[f, 2]
+            e0, e1, e2 = V[b, j, 0] - V[b, i, 0], V[b, j, 1] - V[b, i, 1], V[b, j, 2] - V[b, i, 2]
+            g0, g1, g2 = V[b, l, 0] - V[b, i, 0], V[b, l, 1] - V[b, i, 1], V[b, l, 2] - V[b, i, 2]
+            fn[f, 0], fn[f, 1], fn[f, 2] = e1 * g2 - e2 * g1, e2 * g0 - e0 * g2, e0 * g1 - e1 * g0
+        for k in range(3):
+            for f in range(F.shape[0]):
+                v = F[f, k]
+                out[b, v, 0] += fn[f, 0]
+                out[b, v, 1] += fn[f, 1]
+                out[b, v, 2] += fn[f, 2]
+        for v in range(V.shape[1]):
+            s = 1.0 / max(np.sqrt(out[b, v, 0] ** 2 + out[b, v, 1] ** 2 + out[b, v, 2] ** 2), 1e-20)
+            out[b, v, 0] *= s
+            out[b, v, 1] *= s
+            out[b, v, 2] *= s
+
+
+def _angle_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
     fn = face_normals(v, faces)
     out = np.zeros_like(v)
     for k in range(3):
@@ -34,6 +61,41 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         ang = np.arccos(np.clip(cos, -1.0, 1.0))
         np.add.at(out, faces[:, k], fn * ang[:, None])
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, weighting: str = "angle") -> np.ndarray:
+    """(..., n, 3) unit vertex normals of (..., n, 3) vertices (float64).
+
+    ``weighting``: ``"angle"`` (each face's unit normal times its corner angle, as pmp's
+    default) or ``"area"`` (each face's normal times its area; compiled, batched in parallel).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    if weighting == "angle":
+        if v.ndim == 2:
+            return _angle_normals(v, faces)
+        flat = v.reshape(-1, *v.shape[-2:])
+        return np.stack([_angle_normals(x, faces) for x in flat]).reshape(v.shape)
+    if weighting == "area":
+        flat = np.ascontiguousarray(v.reshape(-1, *v.shape[-2:]))
+        out = np.zeros_like(flat)
+        _area_normals(flat, faces, out)
+        return out.reshape(v.shape)
+    raise ValueError(f"unknown weighting {weighting!r} (use 'angle' or 'area')")
+
+
+def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n,) barycentric vertex areas: a third of the area of every face around a vertex (m^2)."""
+    fa = 0.5 * np.linalg.norm(face_normals(vertices, faces, normalize=False), axis=1)
+    return np.bincount(faces.ravel(), np.repeat(fa / 3, 3), minlength=len(vertices))
+
+
+def enclosed_volume(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(...,) volume enclosed by closed, outward-oriented (..., n, 3) meshes (divergence
+    theorem: the sum of the signed tetrahedra a . (b x c) / 6; m^3 for metres)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    a, b, c = v[..., faces[:, 0], :], v[..., faces[:, 1], :], v[..., faces[:, 2], :]
+    return np.einsum("...ij,...ij->...", a, np.cross(b, c)) / 6.0
 
 
 def adjacency(faces: np.ndarray, n: int) -> sp.csr_matrix:
@@ -56,6 +118,29 @@ def uniform_laplacian(faces: np.ndarray, n: int) -> sp.csr_matrix:
     a = adjacency(faces, n)
     deg = np.asarray(a.sum(axis=1)).ravel()
     return (sp.diags(1.0 / np.maximum(deg, 1)) @ a - sp.identity(n)).tocsr()
+
+
+def cotan_laplacian(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    """(n, n) symmetric cotangent Laplacian of (n, 3) vertices: off-diagonal weights
+    (cot a + cot b) / 2 of the angles opposite each edge, clamped at 0 (so that systems built
+    on it stay definite), diagonal minus the row sums (rows sum to 0). Not divided by areas:
+    ``L = M^-1 Lc`` with :func:`vertex_areas` as M."""
+    v = np.asarray(vertices, dtype=np.float64)
+    n = len(v)
+    rows, cols, vals = [], [], []
+    for k in range(3):
+        i, j, o = faces[:, (k + 1) % 3], faces[:, (k + 2) % 3], faces[:, k]
+        a, b = v[i] - v[o], v[j] - v[o]
+        cot = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(np.cross(a, b), axis=1),
+                                                       1e-300)
+        rows += [i, j]
+        cols += [j, i]
+        vals += [0.5 * cot, 0.5 * cot]
+    w = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(n, n)).tocsr()
+    w.data = np.maximum(w.data, 0.0)
+    w.eliminate_zeros()
+    return (w - sp.diags(np.asarray(w.sum(axis=1)).ravel())).tocsr()
 
 
 def geodesic_distance_to(vertices: np.ndarray, faces: np.ndarray, sources: np.ndarray,

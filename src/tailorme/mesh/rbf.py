@@ -46,6 +46,32 @@ def farthest_point_sampling(points: np.ndarray, k: int, start: int = 0,
     return cand[chosen]
 
 
+def fps_centres(points: np.ndarray, groups) -> np.ndarray:
+    """(k,) indices of warp centres chosen group by group by farthest-point sampling.
+
+    points : (n, 3)
+    groups : sequence of ``(candidates (m_i,) indices, count)``; each group samples ``count``
+        of its candidates not chosen by an earlier group (in their given order), starting at
+        the first of them. k = sum of the counts.
+    """
+    chosen = np.zeros(0, np.int64)
+    for candidates, count in groups:
+        cand = np.asarray(candidates, dtype=np.int64)
+        cand = cand[~np.isin(cand, chosen)]
+        if count > 0:
+            pick = farthest_point_sampling(points, int(count), start=int(cand[0]), candidates=cand)
+            chosen = np.concatenate([chosen, pick])
+    return chosen
+
+
+def fps_warp(rest: np.ndarray, groups) -> tuple[np.ndarray, "TriharmonicWarp"]:
+    """Centres by :func:`fps_centres` on ``rest`` (n, 3) and the :class:`TriharmonicWarp`
+    prefactored on them: (centres (k,), warp). A new shape ``x`` (n, 3) then moves any point
+    set by ``warp.displacement(points, x[centres] - rest[centres])``."""
+    centres = fps_centres(rest, groups)
+    return centres, TriharmonicWarp(np.asarray(rest, dtype=np.float64)[centres])
+
+
 @nb.njit(parallel=True, cache=True, fastmath=True)
 def _evaluate(x, c, w, out):  # pragma: no cover - compiled
     """out[p] = sum_i w_i |x_p - c_i|^3 + w_n + w_{n+1:} x_p, one point per thread."""

@@ -1,7 +1,7 @@
 """Prefactored sparse solvers: factorise once, back-substitute many right-hand sides.
 
 :class:`SPDSolver` uses CHOLMOD through ``cholespy`` when it is installed (about twice as fast
-per solve on 2 cores, ../shared/docs/feasibility.md section 3) and SuperLU from scipy otherwise.
+per solve on 2 cores) and SuperLU from scipy otherwise.
 """
 
 from __future__ import annotations

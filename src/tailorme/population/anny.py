@@ -202,7 +202,7 @@ class AnnyPopulation:
         from ..core.collision import CollisionResolver
         from .correspondence import anny_model, correspondence
         from ..mesh.geometry import vertex_normals
-        from ..mesh.rbf import TriharmonicWarp, farthest_point_sampling
+        from ..mesh.rbf import fps_warp
 
         t = self.template
         self.corr = correspondence(t, self.sex)
@@ -212,11 +212,8 @@ class AnnyPopulation:
         # dense on the body (where the wrap is), sparse in E to keep the warp smooth there
         body = np.setdiff1d(np.arange(t.n_skin), t.excluded)
         n_body = int(self.n_centres * 0.85)
-        self.centres = np.concatenate([
-            farthest_point_sampling(t.mean_skin, n_body, start=body[0], candidates=body),
-            farthest_point_sampling(t.mean_skin, self.n_centres - n_body, start=t.excluded[0],
-                                    candidates=t.excluded)])
-        self.warp = TriharmonicWarp(t.mean_skin[self.centres])
+        self.centres, self.warp = fps_warp(t.mean_skin, [(body, n_body),
+                                                         (t.excluded, self.n_centres - n_body)])
         self.basis = self.warp.basis(t.mean_wrap)
         # clearance per wrap vertex: min(margin, the mean's own gap along the wrap normal)
         n_w = vertex_normals(t.mean_wrap, t.wrap_faces)
@@ -236,7 +233,7 @@ class AnnyPopulation:
     def _anny(self, skeletal: dict, soft: dict) -> dict:
         import torch
 
-        from .correspondence import _posed
+        from .correspondence import posed
 
         both = {**skeletal, **soft}
         ph = {k: np.asarray(both[k], dtype=np.float64)
@@ -245,7 +242,7 @@ class AnnyPopulation:
                                     if k in SKELETAL_CHANGES or k in SOFT_CHANGES})
         n = len(ph["height"])
         with torch.no_grad():
-            return _posed(self.model, ph, self.corr.pose_tensor(n), local, batch=n, outputs=True)
+            return posed(self.model, ph, self.corr.pose_tensor(n), local, batch=n, outputs=True)
 
     def _on_bones(self, out: dict, bones) -> np.ndarray:
         """Linear blend skinning of ``out``'s rest mesh onto posed ``bones`` (B, 104, 4, 4),
@@ -276,13 +273,13 @@ class AnnyPopulation:
 
     def skins(self, skeletal: dict, soft: dict, return_joints: bool = False):
         """(B, 23752, 3) skins (and (B, 104, 3) joints of the lean skeleton, template frame)."""
-        from .correspondence import _placement
+        from .correspondence import placement_map
 
         lean = self._lean(skeletal)
         skins = self._on_bones(self._anny(skeletal, soft), lean["bone_poses"])
         if not return_joints:
             return skins
-        r, t0 = _placement(self.corr, True)
+        r, t0 = placement_map(self.corr, True)
         return skins, lean["bone_poses"][..., :3, 3].numpy().astype(np.float64) @ r + t0
 
     def inner_envelope(self, skeletal: dict) -> np.ndarray:

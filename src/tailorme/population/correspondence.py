@@ -3,11 +3,11 @@
 The template mean skin is registered onto an adult reference Anny body (PyPI ``anny``) and each
 template vertex is stored as barycentrics on an Anny triangle plus an offset along the
 interpolated normal of the posed Anny body, so that any Anny body posed with the fitted arm/hand
-pose becomes a template-topology skin in ~0.5 ms (:func:`to_template`, :func:`anny_skins`).
+pose becomes a template-topology skin in ~1-2 ms (:func:`to_template`, :func:`anny_skins`).
 
-Registration (../shared/docs/feasibility.md section 2): similarity (height ratio, floor, torso
-centre, rigid ICP); Adam fit of Anny's 52 arm/hand bone rotations on a hand + body chamfer (arm
-angle, thumb and fingers); non-rigid ICP (strain-weighted membrane, softening schedule, closest
+Registration: similarity (height ratio, floor, torso centre, rigid ICP); Adam fit of Anny's 52
+arm/hand bone rotations on a hand + body chamfer (arm angle, thumb and fingers); non-rigid ICP
+(:func:`tailorme.mesh.nricp.fit_surface`: strain-weighted membrane, softening schedule, closest
 points both ways, one sparse Cholesky solve per iteration, local stiffening where triangles
 flip); exact embedding. Anny's eyes, teeth/tongue, mouth cavity and separate toes, absent from
 the template, are downweighted and left out of the residuals. Frames: Anny is z-up facing -y,
@@ -30,10 +30,10 @@ from scipy.spatial import cKDTree
 
 from ..cache import cache_path, input_key
 from ..errors import InvalidInputError, TailorMeError
-from ..mesh.geometry import adjacency
 from ..core.io import atomic_path
-from ..mesh.nricp import (_Surface, _closest_on_triangles, _face_normals, _fit_surface,
-                           _flipped, _is_torch, _stats_mm, _vertex_normals)
+from ..mesh.closest import NearestFaces, closest_point_on_triangles
+from ..mesh.geometry import adjacency, enclosed_volume, face_normals, vertex_normals
+from ..mesh.nricp import fit_surface, flipped
 
 ALGO_VERSION = "corr-1"
 N_ANNY = 13718
@@ -53,6 +53,14 @@ _PARTS: dict = {}
 _REF: dict = {}
 
 
+def _is_torch(x) -> bool:
+    return isinstance(x, torch.Tensor)
+
+
+def _stats_mm(d) -> dict:
+    """mean / p95 / max of distances ``d`` (metres) in mm."""
+    d = np.asarray(d) * 1000.0
+    return dict(mean=float(d.mean()), p95=float(np.percentile(d, 95)), max=float(d.max()))
 
 
 def _swap(x, idx, sign):
@@ -96,10 +104,15 @@ def anny_model(sex: str | None = None, local_changes: str = "none"):
     return _MODELS[local_changes]
 
 
-def _posed(model, phen: dict, pose=None, local: dict | None = None, batch: int | None = None,
-           outputs: bool = False):
-    """Posed Anny vertices (B, 13718, 3), torch, Anny frame (or Anny's whole output dict with
-    ``outputs``). Scalars broadcast to ``batch``."""
+def posed(model, phen: dict, pose=None, local: dict | None = None, batch: int | None = None,
+          outputs: bool = False):
+    """Anny's forward pass: posed vertices (B, 13718, 3), torch, Anny frame (or Anny's whole
+    output dict with ``outputs``).
+
+    ``phen`` maps phenotype labels to scalars or (B,) values, ``local`` local-change labels
+    likewise (needs the ``local_changes="default"`` model); scalars broadcast to ``batch``;
+    ``pose`` (B, 104, 4, 4) or None (Anny's rest pose).
+    """
 
     def tensors(d, labels, what):
         out = {}
@@ -132,7 +145,7 @@ def reference_phenotype(sex: str, target_height: float | None = None) -> dict[st
 
         def err(h):
             with torch.no_grad():
-                z = _posed(model, dict(base, height=h))[0, :, 2].numpy()
+                z = posed(model, dict(base, height=h))[0, :, 2].numpy()
             return float(np.ptp(z)) - target_height
 
         h0, h1, f0 = 0.2, 0.5, err(0.2)  # height is linear in the phenotype: secant steps
@@ -145,9 +158,6 @@ def reference_phenotype(sex: str, target_height: float | None = None) -> dict[st
             raise InvalidInputError(f"height {target_height} m is outside Anny's adult range")
         _REF[key] = dict(base, height=float(h1))
     return dict(_REF[key])
-
-
-reference_phenotypes = reference_phenotype  # alias
 
 
 def _parts(model) -> dict:
@@ -224,7 +234,7 @@ def _fit_pose(model, phen, parts, X, hands_t, steps=200, lr=0.02, seed=0):
     trees = (cKDTree(X[hands_t]), cKDTree(X))
     rng = np.random.default_rng(seed)
     for _ in range(steps):
-        V = anny_to_template(_posed(model, phen, _pose_matrix(rv, bones))[0])
+        V = anny_to_template(posed(model, phen, _pose_matrix(rv, bones))[0])
         Vn = V.detach().numpy().astype(np.float64)
         loss = 1e-3 * (rv ** 2).sum()
         body = (rng.choice(parts["body_v"], 3000, replace=False),
@@ -276,10 +286,10 @@ def _embed_all(P, Y, Yn, F, target, tol=1e-6):
     bary, off, err = _embed(P, Y, Yn, F[fid], bary)
     bad = np.flatnonzero(err > tol)
     if len(bad):
-        cand = target.ids[target.tree.query(P[bad], k=target.k)[1]]
+        cand = target.candidates(P[bad])
         for f in cand.T:
             t = Y[F[f]]
-            bj, dj, ej = _embed(P[bad], Y, Yn, F[f], _closest_on_triangles(
+            bj, dj, ej = _embed(P[bad], Y, Yn, F[f], closest_point_on_triangles(
                 P[bad], t[:, 0], t[:, 1], t[:, 2]))
             i, ok = bad[ej < err[bad]], ej < err[bad]
             fid[i], bary[i], off[i], err[i] = f[ok], bj[ok], dj[ok], ej[ok]
@@ -299,20 +309,20 @@ def _register(template, sex: str, verbose: bool = False) -> "Correspondence":
     F = parts["faces"]
     phen = reference_phenotype(sex, float(np.ptp(template.mean_skin[:, 1])))
     with torch.no_grad():
-        Y = anny_to_template(_posed(model, phen)[0]).numpy().astype(np.float64)
+        Y = anny_to_template(posed(model, phen)[0]).numpy().astype(np.float64)
     s, R, t, p0 = _similarity(template.mean_skin, Y, Y[parts["body_v"]])
     X = s * (template.mean_skin - p0) @ R.T + t
     log(f"aligned: scale {s:.4f}, height phenotype {phen['height']:.4f}")
     pose = _fit_pose(model, phen, parts, X, template.hands)
     with torch.no_grad():
-        Y = anny_to_template(_posed(model, phen, pose)[0]).numpy().astype(np.float64)
+        Y = anny_to_template(posed(model, phen, pose)[0]).numpy().astype(np.float64)
     log("arm/hand pose fitted")
-    Yn, target, cover = _vertex_normals(Y, F), _Surface(Y, F, parts["target_faces"]), \
-        parts["cover"]
+    Yn, target, cover = vertex_normals(Y, F, weighting="area"), \
+        NearestFaces(Y, F, parts["target_faces"]), parts["cover"]
     w_fwd = np.ones(len(X))
     w_fwd[template.toes], w_fwd[template.mouth] = 0.1, 0.3
-    Xr = _fit_surface(X, template.skin_faces, target, _face_normals(Y, F), w_fwd, Y[cover],
-                      Yn[cover], np.full(len(cover), 0.5), log=log)
+    Xr = fit_surface(X, template.skin_faces, target, face_normals(Y, F), Y[cover], Yn[cover],
+                     w_fwd, np.full(len(cover), 0.5), log=log)
     fid, bary, off = _embed_all(Xr, Y, Yn, F, target)
     corr = Correspondence(
         sex=sex, face_ids=fid.astype(np.int64), barycentrics=bary, offsets=off,
@@ -329,10 +339,10 @@ def _register(template, sex: str, verbose: bool = False) -> "Correspondence":
 def _residuals(corr, template, Y, parts) -> dict:
     """Point-to-surface residuals (mm) both ways, outside Anny's eyes/teeth/mouth/toes."""
     Xr, TF = corr.registered, template.skin_faces
-    fid, _, _, d = _Surface(Y, parts["faces"], parts["target_faces"]).closest(Xr)
+    fid, _, _, d = NearestFaces(Y, parts["faces"], parts["target_faces"]).closest(Xr)
     keep = ~parts["masked_faces"][fid]
     keep[template.mouth] = keep[template.toes] = False
-    d2 = _Surface(Xr, TF).closest(Y[parts["cover"]])[3]
+    d2 = NearestFaces(Xr, TF).closest(Y[parts["cover"]])[3]
     Xm = to_template(corr, template_to_anny(Y), placement=False)
     aligned = corr.scale * (template.mean_skin - corr.origin) @ corr.rotation.T + corr.translation
     off = np.abs(corr.offsets)
@@ -341,7 +351,7 @@ def _residuals(corr, template, Y, parts) -> dict:
             "max_abs_offset_unmasked_mm": float(off[keep].max() * 1e3),
             "mapped_vs_registered": _stats_mm(np.linalg.norm(Xm - Xr, axis=1)),
             "registered_vs_mean": _stats_mm(np.linalg.norm(Xr - aligned, axis=1)),
-            "flipped_vs_mean": int(_flipped(Xm, template.mean_skin, TF).sum())}
+            "flipped_vs_mean": int(flipped(Xm, template.mean_skin, TF).sum())}
 
 
 def mapping_report(template, corr: "Correspondence", phenotypes=OTHER_PHENOTYPES) -> list:
@@ -352,24 +362,22 @@ def mapping_report(template, corr: "Correspondence", phenotypes=OTHER_PHENOTYPES
     parts = _parts(model)
     phens = [dict(corr.phenotype)] + [dict(corr.phenotype, **p) for p in phenotypes]
     with torch.no_grad():
-        V = _posed(model, {k: [p[k] for p in phens] for k in corr.phenotype},
+        V = posed(model, {k: [p[k] for p in phens] for k in corr.phenotype},
                    corr.pose_tensor(len(phens))).numpy().astype(np.float64)
     S, Y = to_template(corr, V, placement=False), anny_to_template(V)
-    def vol(X, f):
-        return np.einsum("ij,ij->", X[f[:, 0]], np.cross(X[f[:, 1]], X[f[:, 2]])) / 6
-
     out = []
     for b, p in enumerate(phenotypes, start=1):
         e1, e2 = S[b][TF[:, 1]] - S[b][TF[:, 0]], S[b][TF[:, 2]] - S[b][TF[:, 0]]
         q = 2 * np.sqrt(3) * np.linalg.norm(np.cross(e1, e2), axis=1) / (
             (e1 ** 2).sum(1) + (e2 ** 2).sum(1) + ((e2 - e1) ** 2).sum(1))
         out.append(dict(
-            phenotype=dict(p), flipped_vs_reference=int(_flipped(S[b], S[0], TF).sum()),
-            flipped_vs_mean=int(_flipped(S[b], template.mean_skin, TF).sum()),
+            phenotype=dict(p), flipped_vs_reference=int(flipped(S[b], S[0], TF).sum()),
+            flipped_vs_mean=int(flipped(S[b], template.mean_skin, TF).sum()),
             quality_median=float(np.median(q)), quality_p1=float(np.percentile(q, 1)),
             quality_below_0_1=int((q < 0.1).sum()), height_skin=float(np.ptp(S[b][:, 1])),
             height_anny=float(np.ptp(Y[b][parts["body_v"], 1])),
-            volume_ratio=float(vol(S[b], TF) / vol(Y[b], parts["faces"][parts["body_faces"]]))))
+            volume_ratio=float(enclosed_volume(S[b], TF)
+                               / enclosed_volume(Y[b], parts["faces"][parts["body_faces"]]))))
     return out
 
 
@@ -481,34 +489,24 @@ def _load_or_register(template, sex, cache_dir, recompute, verbose) -> Correspon
 
 
 @nb.njit(parallel=True, cache=True)
-def _map_kernel(V, F, tri, bary, off, out):  # pragma: no cover - compiled
-    """out[b] = bary . V[b, tri] + off * normalised(bary . N[b, tri]), Anny's frame."""
+def _map_kernel(V, N, tri, bary, off, out):  # pragma: no cover - compiled
+    """out[b] = bary . V[b, tri] + off * normalised(bary . N[b, tri]), Anny's frame; N (B, n,
+    3) the unit area-weighted vertex normals of V."""
     for b in nb.prange(V.shape[0]):
-        N = np.zeros((V.shape[1], 3))
-        for f in range(F.shape[0]):
-            i, j, k = F[f, 0], F[f, 1], F[f, 2]
-            e0, e1, e2 = V[b, j, 0] - V[b, i, 0], V[b, j, 1] - V[b, i, 1], V[b, j, 2] - V[b, i, 2]
-            g0, g1, g2 = V[b, k, 0] - V[b, i, 0], V[b, k, 1] - V[b, i, 1], V[b, k, 2] - V[b, i, 2]
-            c0, c1, c2 = e1 * g2 - e2 * g1, e2 * g0 - e0 * g2, e0 * g1 - e1 * g0
-            for v in (i, j, k):
-                N[v, 0] += c0
-                N[v, 1] += c1
-                N[v, 2] += c2
-        for v in range(V.shape[1]):
-            inv = 1.0 / max(np.sqrt(N[v, 0] ** 2 + N[v, 1] ** 2 + N[v, 2] ** 2), 1e-20)
-            N[v, 0], N[v, 1], N[v, 2] = N[v, 0] * inv, N[v, 1] * inv, N[v, 2] * inv
         for s in range(tri.shape[0]):
             p0 = p1 = p2 = q0 = q1 = q2 = 0.0
             for k in range(3):
                 w, t = bary[s, k], tri[s, k]
                 p0, p1, p2 = p0 + w * V[b, t, 0], p1 + w * V[b, t, 1], p2 + w * V[b, t, 2]
-                q0, q1, q2 = q0 + w * N[t, 0], q1 + w * N[t, 1], q2 + w * N[t, 2]
+                q0, q1, q2 = q0 + w * N[b, t, 0], q1 + w * N[b, t, 1], q2 + w * N[b, t, 2]
             sc = off[s] / max(np.sqrt(q0 * q0 + q1 * q1 + q2 * q2), 1e-20)
             out[b, s, 0], out[b, s, 1], out[b, s, 2] = p0 + sc * q0, p1 + sc * q1, p2 + sc * q2
 
 
-def _placement(corr: Correspondence, placement: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Row-vector map ``x @ R + t0`` from Anny's frame into the template frame."""
+def placement_map(corr: Correspondence, placement: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(R (3, 3), t0 (3,)): the row-vector map ``x @ R + t0`` from Anny's frame into the
+    template frame; with ``placement`` it also moves the reference onto the template mean
+    (as :func:`to_template` does), otherwise it only turns the frame."""
     if placement:
         return _FRAME.T @ corr.rotation, corr.origin - corr.translation @ corr.rotation
     return _FRAME.T, np.zeros(3)
@@ -516,7 +514,7 @@ def _placement(corr: Correspondence, placement: bool) -> tuple[np.ndarray, np.nd
 
 def to_template(corr: Correspondence, anny_vertices, placement: bool = True):
     """Posed Anny vertices (B, 13718, 3) or (13718, 3), Anny frame -> skins (B, 23752, 3) or
-    (23752, 3), template frame; torch/numpy and dtype are kept (compiled kernel, ~0.5 ms per
+    (23752, 3), template frame; torch/numpy and dtype are kept (compiled kernels, ~1-2 ms per
     body, not differentiable). ``placement`` moves the skins rigidly so that the reference
     lands on the template mean (floor, centre, orientation); otherwise they stay at Anny's
     position, rotated into the template frame."""
@@ -524,14 +522,15 @@ def to_template(corr: Correspondence, anny_vertices, placement: bool = True):
     if shape[-2:] != (N_ANNY, 3) or len(shape) not in (2, 3):
         raise InvalidInputError(f"expected Anny vertices (B, {N_ANNY}, 3), got {shape}")
     F, is_t = _parts(anny_model())["faces"], _is_torch(anny_vertices)
-    R, t0 = _placement(corr, placement)
+    R, t0 = placement_map(corr, placement)
     V = anny_vertices.detach().cpu().numpy() if is_t else np.asarray(anny_vertices)
     dt = V.dtype if V.dtype in (np.float32, np.float64) else np.dtype(np.float64)
     V = np.ascontiguousarray(V.reshape(-1, N_ANNY, 3), dtype=dt)
     if not np.isfinite(V).all():
         raise InvalidInputError("Anny vertices contain NaN or inf")
     out = np.empty((len(V), len(corr.face_ids), 3), dtype=dt)
-    _map_kernel(V, F, F[corr.face_ids], corr.barycentrics.astype(dt), corr.offsets.astype(dt),
+    N = vertex_normals(V, F, weighting="area").astype(dt)
+    _map_kernel(V, N, F[corr.face_ids], corr.barycentrics.astype(dt), corr.offsets.astype(dt),
                 out)
     out = (out @ R.astype(dt) + t0.astype(dt)).reshape(shape[:-2] + (-1, 3))
     return torch.from_numpy(out).to(anny_vertices.device) if is_t else out
@@ -558,11 +557,11 @@ def anny_skins(template, sex: str, phenotypes: dict | None = None,
         raise InvalidInputError(f"phenotype/local-change arrays have different sizes {sizes}")
     model = anny_model(local_changes="default" if local_changes else "none")
     with torch.no_grad():
-        out = _posed(model, phen, corr.pose_tensor(batch), local_changes, batch=batch,
+        out = posed(model, phen, corr.pose_tensor(batch), local_changes, batch=batch,
                      outputs=True)
     skins = to_template(corr, out["vertices"].numpy(), placement=placement)
     if not return_joints:
         return skins
-    R, t0 = _placement(corr, placement)
+    R, t0 = placement_map(corr, placement)
     heads = out["bone_poses"][..., :3, 3].numpy().astype(np.float64)
     return skins, heads @ R + t0

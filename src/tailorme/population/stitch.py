@@ -1,8 +1,7 @@
 """Stitching a region of one skin onto another by differential coordinates.
 
-Used to put a scan's own head back onto an edited body (paper section 6.4,
-reference-viewer.md 5.6) and to attach the excluded region E of a skeleton-only subject to its
-transferred skin. The free region keeps the *shape* of the source (its Laplacian coordinates)
+Used to put a scan's own head back onto an edited body (paper section 6.4) and to attach the
+excluded region E of a skeleton-only subject to its transferred skin. The free region keeps the *shape* of the source (its Laplacian coordinates)
 and meets the locked rest of the body continuously:
 
     L_ff x_f = delta_f - L_fl x_l,
@@ -10,39 +9,20 @@ and meets the locked rest of the body continuously:
 where delta_f are the source's Laplacian coordinates on the free set. Edges that cross the seam
 take their edge vector from a ``seam`` reference (default: the source itself, right for a
 complete scan; the mean skin for a source that is not continuous with a body, such as the E
-part of an artist wrap). L is the cotangent Laplacian of the template's mean skin (weights clamped at 0 so the system
-stays definite). The matrix depends only on the template and the free set, so it is
+part of an artist wrap). L is the cotangent Laplacian of the template's mean skin
+(:func:`~tailorme.mesh.geometry.cotan_laplacian`, weights clamped at 0 so the system stays
+definite). The matrix depends only on the template and the free set, so it is
 factorised once per :class:`DifferentialStitcher`.
 """
 
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 
 from ..core.layers import check_points
-from ..mesh.solvers import SPDSolver
 from ..core.template import N_SKIN, Template
-
-
-def cotan_laplacian(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
-    """(n, n) cotangent Laplacian, weights (cot a + cot b) / 2 clamped at 0, rows sum to 0."""
-    v = np.asarray(vertices, dtype=np.float64)
-    n = len(v)
-    rows, cols, vals = [], [], []
-    for k in range(3):
-        i, j, o = faces[:, (k + 1) % 3], faces[:, (k + 2) % 3], faces[:, k]
-        a, b = v[i] - v[o], v[j] - v[o]
-        cot = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(np.cross(a, b), axis=1),
-                                                       1e-300)
-        rows += [i, j]
-        cols += [j, i]
-        vals += [0.5 * cot, 0.5 * cot]
-    w = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(n, n)).tocsr()
-    w.data = np.maximum(w.data, 0.0)
-    w.eliminate_zeros()
-    return (w - sp.diags(np.asarray(w.sum(axis=1)).ravel())).tocsr()
+from ..mesh.geometry import cotan_laplacian
+from ..mesh.solvers import SPDSolver
 
 
 class DifferentialStitcher:

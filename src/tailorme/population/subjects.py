@@ -193,9 +193,9 @@ BODY_DENSITY = 980.0
 
 def body_volume(skins: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(B,) enclosed volume of closed (B, n, 3) skins, m^3 (divergence theorem)."""
-    s = np.asarray(skins, dtype=np.float64)
-    a, b, c = s[:, faces[:, 0]], s[:, faces[:, 1]], s[:, faces[:, 2]]
-    return np.einsum("bij,bij->b", a, np.cross(b, c)) / 6.0
+    from ..mesh.geometry import enclosed_volume
+
+    return enclosed_volume(skins, faces)
 
 
 def stature_stats(skins: np.ndarray, template: Template) -> dict[str, np.ndarray]:

@@ -19,10 +19,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..mesh.geometry import uniform_laplacian
+from ..core.collision import CollisionConfig
 from ..core.layers import Layers, check_points
-from ..mesh.rbf import TriharmonicWarp, farthest_point_sampling
 from ..core.template import N_SKIN, Template
+from ..mesh.geometry import uniform_laplacian
+from ..mesh.rbf import fps_warp
 
 #: Paper's face-symmetry blend (reference viewer: 0.625).
 FACE_BLEND = 0.75
@@ -62,17 +63,12 @@ class BoneEmbedding:
 
     def __init__(self, template: Template, sex: str = "male", n_centres: int = 3000):
         self.template = template
-        rest = template.template_wrap(sex)
+        self.rest = template.template_wrap(sex)
         allowed = np.setdiff1d(np.arange(N_SKIN), template.mouth)
         head = np.setdiff1d(template.head, template.mouth)
         n_head = min(len(head), n_centres // 2)
-        first = farthest_point_sampling(rest, n_head, start=int(head[0]), candidates=head)
-        rest_pts = np.setdiff1d(allowed, first)
-        second = farthest_point_sampling(rest, n_centres - n_head, start=int(rest_pts[0]),
-                                         candidates=rest_pts)
-        self.centres = np.concatenate([first, second])
-        self.rest = rest
-        self.warp = TriharmonicWarp(rest[self.centres])
+        self.centres, self.warp = fps_warp(self.rest, [(head, n_head),
+                                                       (allowed, n_centres - n_head)])
 
     def __call__(self, layers: Layers, shrink: bool = True) -> np.ndarray:
         """(36860, 3) bone vertices for ``layers`` (its full wrap, E from the skin)."""
@@ -83,6 +79,8 @@ class BoneEmbedding:
 
 
 SIDES = ("wrap", "skin", "none")
+#: The resolver settings of the chain: the paper's, stopping as soon as nothing crosses.
+POST_COLLISION = CollisionConfig(settle=False)
 
 
 def clamp_wrap_inside(skin: np.ndarray, wrap: np.ndarray, template: Template,
@@ -92,7 +90,8 @@ def clamp_wrap_inside(skin: np.ndarray, wrap: np.ndarray, template: Template,
 
     Returns the cut wrap (13391, 3) and the number of vertices moved (0 when nothing crossed).
     """
-    from ..core.collision import _nearest_faces, find_intersections, wrap_outside_skin
+    from ..core.collision import NEAREST_K, find_intersections, wrap_outside_skin
+    from ..mesh.closest import NearestFaces
     from ..mesh.geometry import face_normals
 
     wrap, moved, t = np.array(wrap, dtype=np.float64), 0, template
@@ -101,7 +100,7 @@ def clamp_wrap_inside(skin: np.ndarray, wrap: np.ndarray, template: Template,
         bad = np.union1d(np.unique(t.wrap_faces[pairs[:, 1]]), wrap_outside_skin(skin, wrap, t))
         if not len(bad):
             break
-        f, _ = _nearest_faces(skin, t.skin_faces, wrap[bad])
+        f = NearestFaces(skin, t.skin_faces, k=NEAREST_K).closest(wrap[bad])[0]
         n = face_normals(skin, t.skin_faces)[f]
         depth = np.sum((wrap[bad] - skin[t.skin_faces[f, 0]]) * n, axis=1)
         go = depth > -margin
@@ -117,26 +116,34 @@ class PostConfig:
     ``resolve``: ``"wrap"`` moves the wrap beneath the fixed skin (paper 5.2, used after a
     fit or a skeleton edit); ``"skin"`` keeps the wrap and moves the skin (the symmetric mode,
     for soft tissue edited over a fixed skeleton; the viewer lacks it); ``"none"``.
-    ``collision_mode``: ``"paper"`` or ``"viewer"`` (:class:`~tailorme.core.collision.CollisionResolver`).
-    ``settle``: the resolve stops as soon as nothing crosses, as the paper's does (4-6 outer
-    iterations on fits of the open population, 0.5-0.8 s); the population build settles the
-    colliding vertices to the full 2.5 mm depth instead (13-17 iterations, 1.5-1.9 s).
+    ``collision``: every option of the resolver (:class:`~tailorme.core.collision.CollisionConfig`,
+    ``mode`` ``"paper"`` or ``"viewer"``). By default ``settle=False``: the resolve stops as soon
+    as nothing crosses, as the paper's does (4-6 outer iterations on fits of the open
+    population, 0.5-0.8 s); the population build settles the colliding vertices to the full
+    2.5 mm depth instead (13-17 iterations, 1.5-1.9 s).
+    ``fallback``: a resolve that leaves crossings gets a second, wrap-side round, then a clamp
+    of the wrap vertices still crossing.
     """
 
     face_blend: float = FACE_BLEND
     smooth: bool = True
     resolve: str = "wrap"
-    collision_mode: str = "paper"
+    collision: CollisionConfig = POST_COLLISION
     shrink: bool = True
     bones: bool = True
     bone_centres: int = 3000
-    settle: bool = False    # stop when collision-free (paper); True: also settle C to the margin
-    fallback: bool = True   # a resolve that leaves crossings gets a second, wrap-side round,
-    #                         then a clamp of the wrap vertices still crossing
+    fallback: bool = True
 
     def __post_init__(self):
         if self.resolve not in SIDES:
             raise ValueError(f"unknown resolve side {self.resolve!r} (use {', '.join(SIDES)})")
+        if not isinstance(self.collision, CollisionConfig):
+            raise TypeError("collision must be a CollisionConfig")
+
+    @property
+    def collision_mode(self) -> str:
+        """The resolver's mode, ``"paper"`` or ``"viewer"`` (``collision.mode``)."""
+        return self.collision.mode
 
 
 @dataclass(frozen=True, eq=False)
@@ -174,8 +181,7 @@ class PostProcessor:
         if self._resolver is None:
             from ..core.collision import CollisionResolver
 
-            self._resolver = CollisionResolver(self.template, mode=self.config.collision_mode,
-                                               settle=self.config.settle)
+            self._resolver = CollisionResolver(self.template, self.config.collision)
         return self._resolver
 
     @property
