@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from tailorme.core.align import align_skin, pelvis_band, to_scan_frame
+from tailorme.core.align import align_skin, to_scan_frame
 from tailorme.core.io import write_mesh
 from tailorme.core.meshio import load_scan, load_skin
 from tailorme.errors import InvalidInputError
@@ -57,12 +57,10 @@ def test_turned_and_moved_body_aligns_to_the_same_skin(template, bodies, angle):
     assert abs(np.linalg.det(tr[:3, :3]) - 1) < 1e-12 and abs(tr[1, 1] - 1) < 1e-12
 
 
-def test_translation_pins_the_pelvis_band(template, bodies):
-    band = pelvis_band(template)
-    assert 500 < len(band) < 3000
+def test_translation_maps_centroid_onto_centroid(template, bodies):
     for body in bodies:
         aligned, rep = align_skin(body.skin + [0.0, 0.3, 0.0], template)
-        assert np.abs(aligned[band].mean(0) - template.mean_skin[band].mean(0)).max() < 1e-9
+        assert np.abs(aligned.mean(0) - template.mean_skin.mean(0)).max() < 1e-12
         assert rep["procrustes_residual_mm"] < 60 and rep["tilt_deg"] < 5
 
 

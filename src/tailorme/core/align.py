@@ -1,9 +1,10 @@
-"""Input sanity and rigid alignment of a skin in template topology (paper section 4).
+"""Input sanity and rigid alignment of a skin in template topology.
 
-The model (paper sections 3-4) works in the template's frame: metres, +y up, facing +z. A user's
-skin shares the template's topology (vertex ``i`` is mean vertex ``i``), so a Procrustes fit
-through that fixed correspondence tells at once whether the file can be fitted at all, before
-any model is loaded:
+The fit (paper section 6.5) starts from "a registered surface scan conforming to our skin layer
+topology" in the template's frame (metres, +y up, facing +z); the paper is silent on checking
+or placing it, so this module is ours. A user's skin shares the template's topology (vertex
+``i`` is mean vertex ``i``), so a Procrustes fit through that fixed correspondence tells at
+once whether the file can be fitted at all, before any model is loaded:
 
 1. **Vertex order.** The best similarity transform (scale, rotation or reflection, translation)
    leaves a residual relative to the body's size. A registered body of any shape and standing
@@ -17,11 +18,18 @@ any model is loaded:
    one with its y axis flipped); a best rotation that tilts the up axis by more than
    :data:`MAX_TILT_DEG` means a body lying down, upside down or in a z-up file. Each is refused
    with the coordinate change that fixes it.
-4. **Alignment.** A body that passes is turned about +y by the angle that best maps it onto the
-   mean skin (closed-form 2D Procrustes in the horizontal plane, any angle) and translated so
-   that its pelvis band lands on the mean's (see :func:`pelvis_band`); no scaling, no tilt
-   correction (a forward lean is shape). Both steps commute with any rotation about +y and any
-   translation of the input, so the aligned skin does not depend on where the scan stands.
+4. **Alignment.** A body that passes is turned about +y and translated by the rigid motion
+   that best maps it onto the mean skin: the angle by closed-form 2D Procrustes in the
+   horizontal plane (any angle, 180 included), the translation centroid onto centroid; no
+   scaling, no tilt correction (a forward lean is shape). Both commute with any rotation about
+   +y and any translation of the input, so the aligned skin does not depend on where the scan
+   stands.
+
+The decoder has no translation of its own, and the bodies it was trained on are not placed
+centroid on centroid (over 120 decoded samples the skin centroid spreads 1 / 22 / 7 mm in
+x / y / z; a pelvis-band anchor spreads less vertically but more front to back and fitted
+worse), so a body that was already in the model's frame moves by that much; the fitter is
+the place to take up that residual offset.
 """
 
 from __future__ import annotations
@@ -73,18 +81,10 @@ def units_problem(height: float, lo: float, hi: float) -> str | None:
             f"(wrong units, or not a whole body?)")
 
 
-def pelvis_band(template: Template) -> np.ndarray:
-    """(k,) mean-skin vertices at 42-57 % of its height within 0.21 m of the mid-plane.
-
-    The model's bodies are pinned near the pelvis (their per-vertex spread is smallest there,
-    about 5 mm against 22 mm for the whole body's centroid, measured on 120 decoded samples),
-    so translating by this band keeps a body from the model's own population where it is.
-    """
-    def build() -> np.ndarray:
-        m = template.mean_skin
-        y = (m[:, 1] - m[:, 1].min()) / np.ptp(m[:, 1])
-        return np.flatnonzero((y >= 0.42) & (y <= 0.57) & (np.abs(m[:, 0]) <= 0.21))
-    return template.derived("align_pelvis_band", build)
+def _centroid(p: np.ndarray) -> np.ndarray:
+    """Mean of (n, 3) points about their first one: exact to float rounding of the body's
+    size, not of its distance from the origin."""
+    return p[0] + (p - p[0]).mean(axis=0)
 
 
 def _yaw(angle_deg: float) -> np.ndarray:
@@ -194,8 +194,7 @@ def align_skin(skin: np.ndarray, template: Template, *, name: str = "skin",
     # rounded to 1e-9 degrees (2e-11 m at 1 m) so that a body already in the frame stays bit-exact
     yaw = round(math.degrees(math.atan2(b, a)), 9) + 0.0 if align else 0.0
     r = _yaw(yaw)
-    band = pelvis_band(template)
-    t = mean[band].mean(axis=0) - r @ x[band].mean(axis=0) if align else np.zeros(3)
+    t = _centroid(mean) - r @ _centroid(x) if align else np.zeros(3)
     aligned = x @ r.T + t
     rms = float(np.sqrt(((aligned - mean) ** 2).sum(axis=1).mean()))
     tilt = _tilt_deg(rotation)
