@@ -2,19 +2,23 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 
 from tailorme.core.io import read_mesh, write_mesh
 
+CLI = [sys.executable, "-m", "tailorme.app.cli"]
+
 
 def run(*args, env=None, cwd=None):
     e = dict(os.environ)
     e.update(env or {})
-    return subprocess.run([sys.executable, "-m", "tailorme.app.cli", *map(str, args)],
+    return subprocess.run([*CLI, *map(str, args)],
                           capture_output=True, text=True, env=e, cwd=cwd, timeout=300)
 
 
@@ -25,6 +29,80 @@ def one_line_error(res, *words):
     for w in words:
         assert w in lines[0], lines[0]
     assert "Traceback" not in res.stderr
+
+
+# --------------------------------------------------------------------------------------------
+# usage and argument errors: one line, exit 2, nothing written, before the model loads
+
+
+@pytest.fixture(scope="module")
+def mean_file(tmp_path_factory, template, mean):
+    d = tmp_path_factory.mktemp("mean")
+    (d / "afile").write_text("x")
+    return write_mesh(d / "mean.ply", mean.skin, template.skin_faces)
+
+
+BAD = [  # (arguments; "{scan}", "{out}", "{file}", "{dir}" filled in), words of the line
+    ([], ["missing command", "fit", "sample"]),
+    (["measure"], ["measure", "Missing argument"]),
+    (["measure", "{scan}", "--bogus"], ["No such option: --bogus"]),
+    (["fitt"], ["No such command 'fitt'"]),
+    (["population"], ["missing command", "build"]),
+    (["sample", "-o", "{out}", "--n", "abc"], ["--n", "integer"]),
+    (["sample", "-o", "{out}", "--n", "0"], ["--n must be between 1 and 100000, got 0"]),
+    (["sample", "-o", "{out}", "--n", "-1"], ["--n must be between 1 and 100000"]),
+    (["sample", "-o", "{out}", "--scale", "nan"], ["--scale"]),
+    (["fit", "{dir}/missing.ply", "-o", "{out}"], ["missing.ply"]),
+    (["fit", "{scan}", "-o", "{file}"], ["afile", "not a folder"]),
+    (["fit", "{scan}", "-o", "{file}/sub"], ["afile is a file"]),
+    (["fit", "{scan}", "-o", "{out}", "--json", "{dir}"], ["--json", "is a folder"]),
+    (["fit", "{scan}", "-o", "{out}", "--sex", "other"], ["--sex", "other"]),
+    (["fit", "{scan}", "-o", "{out}", "--method", "lbfgs"], ["lbfgs"]),
+    (["fit", "{scan}", "-o", "{out}", "--format", "stl"], ["stl"]),
+    (["fit", "{scan}", "-o", "{out}", "--model", "{dir}/none.safetensors"],
+     ["none.safetensors"]),
+    (["edit", "{scan}", "-o", "{out}"], ["nothing to edit"]),
+    (["edit", "{scan}", "-o", "{out}", "--waist", "-2"],
+     ["waist change -2 m is outside", "SD", "metres"]),
+    (["edit", "{scan}", "-o", "{out}", "--arm-length", "5"], ["arm_length change 5 m"]),
+    (["edit", "{scan}", "-o", "{out}", "--target", "waist=-1"],
+     ["waist target -1 m is outside", "SD"]),
+    (["edit", "{scan}", "-o", "{out}", "--target", "neck=0.4"], ["neck"]),
+    (["edit", "{scan}", "-o", "{out}", "--latent", "999=1"], ["out of range 0..102"]),
+    (["edit", "{scan}", "-o", "{out}", "--latent", "3=1e30"], ["latent 3 = 1e+30 is outside"]),
+    (["edit", "{scan}", "-o", "{out}", "--latent", "x=1"], ["INDEX=VALUE"]),
+    (["edit", "{scan}", "-o", "{out}", "--waist", "abc"], ["--waist"]),
+    (["edit", "{scan}", "-o", "{out}", "--hold", "some"], ["hold policy"]),
+]
+
+
+@pytest.mark.parametrize("args, words", BAD, ids=[" ".join(a) or "no-args" for a, _ in BAD])
+def test_bad_arguments_are_one_line_before_any_work(tmp_path, mean_file, args, words):
+    fill = {"scan": str(mean_file), "out": str(tmp_path / "o"), "file": str(mean_file.parent /
+            "afile"), "dir": str(tmp_path)}
+    argv = [a.format(**fill) for a in args]
+    if args[:1] in (["fit"], ["edit"], ["sample"]) and "--json" not in args:
+        argv += ["--json", str(tmp_path / "s.json")]  # a summary must not be written either
+    t0 = time.perf_counter()
+    res = run(*argv)
+    wall = time.perf_counter() - t0
+    one_line_error(res, *words)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written
+    assert wall < 10.0, wall  # refused before the model loads (loading takes 10-30 s)
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    res = run("measure", tmp_path / "missing.obj", env={"TAILORME_DEBUG": "1"})
+    assert res.returncode == 2 and "Traceback" in res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith("tailorme: error:")
+    res = run("--debug", "measure", tmp_path / "missing.obj")
+    assert res.returncode == 2 and "Traceback" in res.stderr
+
+
+def test_os_error_is_one_line(mean_file):
+    """The file system refusing a write (here /proc) is one line, not a traceback."""
+    res = run("measure", mean_file, "--json", "/proc/tailorme-test.json")
+    one_line_error(res)
 
 
 def test_demo_writes_meshes_picture_and_table(tmp_path):
@@ -100,6 +178,7 @@ def test_missing_template_is_one_line_exit_2(tmp_path):
 
 def test_bad_format_option(tmp_path):
     one_line_error(run("demo", "-o", tmp_path / "d", "--format", "stl"), "stl")
+    one_line_error(run("demo", "-o", tmp_path / "d", "--transfer", "--format", "glb"), "glb")
     assert not (tmp_path / "d").exists()
 
 
@@ -156,6 +235,11 @@ def test_fit_command_writes_layers_bones_and_summary(tmp_path, scan_file):
     doc = json.loads((tmp_path / "f.json").read_text())
     assert SUMMARY_KEYS <= set(doc) and len(doc["latent"]) == 103
     assert doc["intersections"] == 0 and doc["skin_mae_mm"] < 5.0
+    err = doc["fit_error_mm"]
+    assert set(err) == {"all", "outside_e", "torso", "arms", "legs"} and err["outside_e"] < 5.0
+    q = doc["quality"]
+    assert q["passed"] and q["thresholds"]["fit_error_outside_e_mm"] == 10.0
+    assert doc["input"]["path"] == "scan.ply" and len(doc["input"]["transform"]) == 4
     names = sorted(p.name for p in (tmp_path / "o").iterdir())
     assert names == ["fit_bones.glb", "fit_skin.glb", "fit_wrap.glb"]
 
@@ -179,7 +263,60 @@ def test_sample_command(tmp_path):
     assert res.returncode == 0, res.stderr
     doc = json.loads((tmp_path / "s.json").read_text())
     assert doc["n"] == 2 and doc["intersections"] == 0 and len(doc["people"]) == 2
+    assert doc["quality"] == {"passed": True, "failed": 0}
     assert (tmp_path / "s" / "sample0001_skin.ply").is_file()
+    # each body has its own summary beside its meshes, the one the summary holds
+    one = json.loads((tmp_path / "s" / "sample0001.json").read_text())
+    assert one == doc["people"][1] and one["files"] == ["sample0001_skin.ply",
+                                                        "sample0001_wrap.ply"]
+    assert len(one["latent"]) == 103 and one["quality"]["passed"]
+
+
+def test_sample_interrupted_keeps_the_bodies_written(tmp_path):
+    """Ctrl-C (SIGINT) stops at once: exit 130, one line, every body written so far valid."""
+    out = tmp_path / "s"
+    p = subprocess.Popen([*CLI, "sample", "--n", "50", "-o", str(out), "--no-bones",
+                          "--format", "ply", "--json", str(tmp_path / "s.json")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.monotonic()
+        while not (out / "sample0000.json").exists():
+            assert p.poll() is None and time.monotonic() - t0 < 240, p.stderr.read()
+            time.sleep(0.05)
+        time.sleep(0.5)  # in the middle of the next body
+        t = time.monotonic()
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=10)
+        assert time.monotonic() - t < 2.0
+    finally:
+        p.kill()
+    assert p.returncode == 130 and err.strip().splitlines() == ["tailorme: interrupted"], err
+    assert not (tmp_path / "s.json").exists()  # the summary is written at the end only
+    names = sorted(q.name for q in out.iterdir())
+    assert not [n for n in names if n.startswith(".")]  # no temporary file left
+    bodies = [n[:-5] for n in names if n.endswith(".json")]
+    assert bodies and bodies[0] == "sample0000"
+    for b in bodies:
+        doc = json.loads((out / f"{b}.json").read_text())
+        for f in doc["files"]:
+            assert read_mesh(out / f).vertices.shape[0] in (23752, 13391)
+
+
+def test_quality_gate_exit_3_unless_allowed(tmp_path, template, scan_file):
+    """A scan far from the model (25 % wider) is written, warned about and exits 3."""
+    wide = read_mesh(scan_file).vertices * [1.25, 1.0, 1.25]
+    path = write_mesh(tmp_path / "wide.ply", wide, template.skin_faces)
+    res = run("fit", path, "-o", tmp_path / "o", "--json", tmp_path / "f.json",
+              "--format", "ply")
+    assert res.returncode == 3, res.stderr
+    warn = [ln for ln in res.stderr.splitlines() if ln.startswith("tailorme: warning:")]
+    assert len(warn) == 1 and "mm exceeds 10 mm" in warn[0] and "exit code 3" in warn[0]
+    doc = json.loads((tmp_path / "f.json").read_text())
+    assert doc["quality"]["passed"] is False
+    assert doc["quality"]["figures"]["fit_error_outside_e_mm"] > 10.0
+    assert (tmp_path / "o" / "fit_wrap.ply").is_file()  # written all the same
+    res = run("fit", path, "-o", tmp_path / "o2", "--allow-poor-fit", "--format", "ply")
+    assert res.returncode == 0 and "tailorme: warning:" in res.stderr, res.stderr
 
 
 def test_fit_and_edit_bad_inputs_exit_2_and_write_nothing(tmp_path, template, mean, scan_file):

@@ -36,6 +36,7 @@ _EXPORTS = {
     "measure": "tailorme.core.measure",
     "MEASUREMENTS": "tailorme.core.measure",
     "read_mesh": "tailorme.core.io",
+    "load_scan": "tailorme.core.meshio",
     "write_mesh": "tailorme.core.io",
     "VolumetricTransfer": "tailorme.population.transfer",
     "TailorMe": "tailorme.shape.model",

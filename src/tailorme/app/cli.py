@@ -1,98 +1,91 @@
 """The ``tailorme`` command line.
 
-Bad input ends with one line on stderr (``tailorme: error: ...``) and exit code 2; nothing is
-written then (every writer is atomic).
+Every command checks all its arguments before any long work (output folders and files, the
+scan, the request against the model's ranges, counts), so bad input ends with one line on
+stderr, ``tailorme: error: ...``, exit code 2, and nothing written; every file is written
+atomically. Exit codes (also in ``tailorme --help``)::
+
+    0    done
+    1    internal error (a bug: ``--debug`` or TAILORME_DEBUG=1 shows the traceback)
+    2    bad input: usage, arguments, files, file system
+    3    written, but the quality gate failed (fit error above 10 mm outside E, or skin/wrap
+         crossings left by post-processing); ``--allow-poor-fit`` exits 0 instead
+    130  interrupted (Ctrl-C); what was complete is kept, nothing is half-written
+
+:func:`main` runs the command in a forked worker process (:mod:`tailorme.app.runner`), so
+that Ctrl-C stops any command within a second. Long steps show a progress display on a
+terminal (:class:`~tailorme.app.options.Progress`) and nothing otherwise.
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from ..errors import TailorMeError
-from . import cli_learn
-from .options import COLL, DEVICE, FORMAT, JSON, METHOD, MODEL, SEX, check_format
+from ..core.sex import Sex
+from ..errors import InvalidInputError
+from . import cli_learn, runner
+from .options import (ALLOW_POOR, COLL, DEVICE, FORMAT, JSON, METHOD, MODEL, SEX,
+                      Progress, check_choice, check_device, check_disk, check_format,
+                      check_output_dir, check_output_file, check_range)
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="TailorMe: anatomically constrained volumetric human shape model.")
+EXIT_CODES = ("exit codes: 0 done; 1 internal error (--debug or TAILORME_DEBUG=1 shows the "
+              "traceback); 2 bad input; 3 written, but the quality gate failed (fit error "
+              "above 10 mm outside E or crossings left; --allow-poor-fit exits 0); "
+              "130 interrupted")
+#: Largest ``sample --n`` (each body takes seconds and about 3-6 MB of files).
+MAX_SAMPLES = 100_000
 
-
-@app.command()
-def demo(out: Path = typer.Option(Path("tailorme-demo"), "-o", "--out", help="output folder"),
-         fmt: str = typer.Option("obj", "--format", help="mesh format: obj, ply, off or glb"),
-         sex: str = typer.Option("female", "--sex", help="male or female"),
-         scan: Optional[Path] = typer.Option(None, "--scan", help="skin to edit (default: the "
-                                             "template's mean skin)"),
-         method: str = typer.Option("fast", "--method", help="fit method: fast or paper"),
-         transfer: bool = typer.Option(False, "--transfer", help="the volumetric transfer "
-                                       "demo instead (mean tissue on two skeletons)")):
-    """Fit a scan, shorten the arms by 38 mm and the waist by 50 mm, post-process, export."""
-    from .demo import run_demo, run_transfer_demo
-    from ..core.template import load_template
-
-    template = load_template()
-    if transfer:
-        check_format(fmt)
-        run_transfer_demo(template, out, fmt=fmt, log=typer.echo)
-        return
-    check_format(fmt, glb=True)
-    if sex not in ("male", "female"):
-        raise TailorMeError(f"unknown sex {sex!r} (use male or female)")
-    if method not in ("fast", "paper"):
-        raise TailorMeError(f"unknown fit method {method!r} (use fast or paper)")
-    skin = _load_scan(scan) if scan is not None else None
-    run_demo(template, out, fmt=fmt, sex=sex, scan=skin, method=method, log=typer.echo)
-
-
-@app.command("measure")
-def measure_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology"),
-                wrap: Optional[Path] = typer.Option(None, "--wrap",
-                                                    help="skeleton wrap (cut or full)"),
-                json_path: Optional[Path] = typer.Option(None, "--json", help="write JSON here")):
-    """Print the seven TailorMe measurements (girths from the skin, lengths from the wrap)."""
-    from ..core.io import write_text_atomic
-    from ..core.measure import format_table, measure_skin, measure_wrap
-    from ..core.meshio import load_skin, load_wrap
-    from ..core.template import load_template
-
-    template = load_template()
-    values = {}
-    if wrap is not None:
-        values.update(measure_wrap(load_wrap(wrap, template), template))
-    values.update(measure_skin(load_skin(skin, template), template))
-    typer.echo(format_table(values))
-    if json_path is not None:
-        write_text_atomic(json_path, json.dumps({"unit": "m", "measurements": values}, indent=2))
+app = typer.Typer(add_completion=False, no_args_is_help=False, epilog=EXIT_CODES,
+                  help="TailorMe: anatomically constrained volumetric human shape model. "
+                       "Add --debug anywhere for tracebacks.")
+STAGES = {"fit": "fitting", "edit": "editing", "post": "post-processing",
+          "decode": "decoding"}
 
 
 # --------------------------------------------------------------------------------------------
-# fit / edit / sample
+# shared steps
 
 
-def _pipeline(sex: str, model: Optional[Path], device: str, method: str, collisions: str,
-              bones: bool = True):
+def _load_scan(path: Path, template) -> tuple:
+    """(skin (23752, 3) m, report dict) of a scan: checked and aligned to the model frame."""
+    from ..core.meshio import load_scan
+
+    scan = load_scan(path, template)
+    return scan.skin, scan.report
+
+
+def _card(model: Optional[Path], sex: Sex):
+    """The model's card (names, statistics, ranges), read without loading the network."""
+    from ..shape.card import ModelCard
+
+    card = ModelCard.read(model if model is not None else sex.value)
+    if model is not None and card.sex != sex:
+        typer.echo(f"note: {model} is a {card.sex} model", err=True)
+    return card
+
+
+def _pipeline(card, device: str, method: str, collisions: str, bones: bool = True, edit=None):
+    from ..core.template import load_template
     from ..shape.fit import FitConfig
+    from ..shape.model import TailorMe
     from ..shape.pipeline import Pipeline
     from ..shape.post import POST_COLLISION, PostConfig
-    from ..shape.model import TailorMe
-    from ..core.template import load_template
 
-    if sex not in ("male", "female"):
-        raise TailorMeError(f"unknown sex {sex!r} (use male or female)")
-    if collisions not in ("paper", "viewer"):
-        raise TailorMeError(f"unknown collision mode {collisions!r} (use paper or viewer)")
-    if device != "cpu" and not device.startswith(("cuda", "mps")):
-        raise TailorMeError(f"unknown device {device!r} (use cpu or cuda)")
-    template = load_template()
-    m = TailorMe.load(str(model) if model is not None else sex, template, device=device)
-    if model is not None and m.sex != sex:
-        typer.echo(f"note: {model} is a {m.sex} model", err=True)
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise InvalidInputError(f"--device {device}: no CUDA device here (use --device cpu)")
+    m = TailorMe.load(card.path, load_template(), device=device)
     return Pipeline(m, FitConfig(method=method),
-                    PostConfig(collision=POST_COLLISION.replace(mode=collisions), bones=bones))
+                    PostConfig(collision=POST_COLLISION.replace(mode=collisions), bones=bones),
+                    edit)
 
 
 def _write_outcome(out: Path, stem: str, oc, template, fmt: str) -> list[Path]:
@@ -102,51 +95,154 @@ def _write_outcome(out: Path, stem: str, oc, template, fmt: str) -> list[Path]:
                        bones=oc.post.bones)
 
 
-def _finish(summary: dict, files: list[Path], json_path: Optional[Path], t0: float) -> None:
-    import time as _time
+def _gate(problems: list[str], allow_poor: bool) -> int:
+    """Warning lines for a failed quality gate; exit code 3 unless ``allow_poor``."""
+    fail = bool(problems) and not allow_poor
+    for k, p in enumerate(problems):
+        last = k == len(problems) - 1
+        typer.echo(f"tailorme: warning: {p}"
+                   f"{' (quality gate: exit code 3; --allow-poor-fit accepts)' if fail and last else ''}",
+                   err=True)
+    return 3 if fail else 0
 
+
+def _finish(summary: dict, files: list[Path], json_path: Optional[Path], t0: float) -> None:
     from ..core.io import write_text_atomic
 
     summary["files"] = [str(f) for f in files]
-    summary["wall_seconds"] = _time.perf_counter() - t0
+    summary["wall_seconds"] = time.perf_counter() - t0
     if json_path is not None:
         write_text_atomic(json_path, json.dumps(summary, indent=1))
     typer.echo(f"wrote {len(files)} files in {summary['wall_seconds']:.1f} s")
 
 
-def _load_scan(skin: Path):
-    from ..core.meshio import load_skin
+def _check_common(out: Path, fmt: str, json_path: Optional[Path], method: str,
+                  collisions: str, device: str) -> None:
+    check_format(fmt, glb=True)
+    check_choice(method, ("fast", "paper"), "fit method")
+    check_choice(collisions, ("paper", "viewer"), "collision mode")
+    check_device(device)
+    check_output_dir(out)
+    check_output_file(json_path)
+
+
+def _run_job(pipe, job, what: str):
+    """Run ``job(progress)`` under a progress display; print the job's notes."""
+    with Progress() as prog:
+        prog.stage(what)
+        oc = job(lambda step: prog.stage(f"{STAGES.get(step, step)} {what}"))
+    for note in oc.notes:
+        typer.echo(f"note: {note}", err=True)
+    return oc
+
+
+# --------------------------------------------------------------------------------------------
+# commands
+
+
+@app.callback()
+def _root():
+    """TailorMe: anatomically constrained volumetric human shape model."""
+
+
+@app.command()
+def demo(out: Path = typer.Option(Path("tailorme-demo"), "-o", "--out", help="output folder"),
+         fmt: str = typer.Option("obj", "--format", help="mesh format: obj, ply, off or glb"),
+         sex: Sex = SEX,
+         scan: Optional[Path] = typer.Option(None, "--scan", help="skin to edit (default: the "
+                                             "template's mean skin)"),
+         method: str = typer.Option("fast", "--method", help="fit method: fast or paper"),
+         transfer: bool = typer.Option(False, "--transfer", help="the volumetric transfer "
+                                       "demo instead (mean tissue on two skeletons)"),
+         allow_poor: bool = ALLOW_POOR):
+    """Fit a scan, shorten the arms by 38 mm and the waist by 50 mm, post-process, export."""
+    from ..core.template import load_template
+    from .demo import run_demo, run_transfer_demo
+
+    check_format(fmt, glb=not transfer)
+    check_choice(method, ("fast", "paper"), "fit method")
+    check_output_dir(out)
+    template = load_template()
+    if transfer:
+        run_transfer_demo(template, out, fmt=fmt, log=typer.echo)
+        return 0
+    skin = _load_scan(scan, template)[0] if scan is not None else None
+    res = run_demo(template, out, fmt=fmt, sex=sex.value, scan=skin, method=method,
+                   log=typer.echo)
+    return _gate(res.summary["fit"]["quality"]["problems"]
+                 + res.summary["edit"]["quality"]["problems"], allow_poor)
+
+
+@app.command("measure")
+def measure_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology"),
+                wrap: Optional[Path] = typer.Option(None, "--wrap",
+                                                    help="skeleton wrap (cut or full)"),
+                json_path: Optional[Path] = JSON):
+    """Print the seven TailorMe measurements (girths from the skin, lengths from the wrap)."""
+    import numpy as np
+
+    from ..core.io import write_text_atomic
+    from ..core.measure import format_table, measure_skin, measure_wrap
+    from ..core.meshio import load_wrap
     from ..core.template import load_template
 
-    return load_skin(skin, load_template())
+    check_output_file(json_path)
+    template = load_template()
+    s, report = _load_scan(skin, template)
+    values = {}
+    if wrap is not None:  # into the frame the skin was aligned to
+        t = np.asarray(report.get("transform", np.eye(4)), dtype=np.float64)
+        w = load_wrap(wrap, template)
+        values.update(measure_wrap(w @ t[:3, :3].T + t[:3, 3], template))
+    values.update(measure_skin(s, template))
+    typer.echo(format_table(values))
+    if json_path is not None:
+        write_text_atomic(json_path, json.dumps({"unit": "m", "measurements": values,
+                                                 "input": report}, indent=2))
 
 
 @app.command("fit")
 def fit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology (metres)"),
             out: Path = typer.Option(..., "-o", "--out", help="output folder"),
-            sex: str = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
+            sex: Sex = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
             fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
-            collisions: str = COLL):
+            collisions: str = COLL, allow_poor: bool = ALLOW_POOR):
     """Fit the model to a skin: its skeleton wrap, bones and measurements."""
-    import time as _time
-
     from ..core.measure import format_table
+    from ..core.template import load_template
 
-    t0 = _time.perf_counter()
-    check_format(fmt, glb=True)
-    scan = _load_scan(skin)
-    pipe = _pipeline(sex, model, device, method, collisions)
-    typer.echo(f"fitting {skin.name} ({method}) ...", err=True)
-    oc = pipe.fit(scan)
-    typer.echo(f"fit: skin MAE {oc.skin_mae_mm:.2f} mm in {oc.seconds['fit']:.2f} s; post-"
-               f"processing {oc.seconds['post']:.2f} s; {oc.post.intersections} intersections",
-               err=True)
+    t0 = time.perf_counter()
+    _check_common(out, fmt, json_path, method, collisions, device)
+    scan, report = _load_scan(skin, load_template())
+    card = _card(model, sex)
+    with Progress() as prog:
+        prog.stage("loading the model")
+        pipe = _pipeline(card, device, method, collisions)
+    oc = _run_job(pipe, lambda p: pipe.fit(scan, progress=p), skin.name)
+    typer.echo(f"fit: skin MAE {oc.skin_mae_mm:.2f} mm ({oc.fit_errors_mm['outside_e']:.2f} mm "
+               f"outside E) in {oc.seconds['fit']:.2f} s; post-processing "
+               f"{oc.seconds['post']:.2f} s; {oc.post.intersections} intersections", err=True)
     typer.echo(format_table(oc.after))
     files = _write_outcome(out, "fit", oc, pipe.template, fmt)
-    _finish(oc.summary(), files, json_path, t0)
+    summary = {**oc.summary(), "input": report, "model": str(card.path)}
+    _finish(summary, files, json_path, t0)
+    return _gate(oc.quality["problems"], allow_poor)
 
 
-_MEAS_HELP = "change in metres"
+_MEAS_HELP = "change in metres (within +-4 population SD)"
+
+
+def _pairs(items: list[str], flag: str, key=str, form: str = "NAME=VALUE") -> dict:
+    out = {}
+    for it in items:
+        name, sep, value = it.partition("=")
+        try:
+            if not sep:
+                raise ValueError
+            out[key(name.strip())] = float(value)
+        except ValueError:
+            raise InvalidInputError(f"{flag} {it!r}: expected {form}") from None
+    return out
 
 
 @app.command("edit")
@@ -159,108 +255,132 @@ def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolo
              waist: Optional[float] = typer.Option(None, "--waist", help=_MEAS_HELP),
              abdomen: Optional[float] = typer.Option(None, "--abdomen", help=_MEAS_HELP),
              hip: Optional[float] = typer.Option(None, "--hip", help=_MEAS_HELP),
-             target: list[str] = typer.Option([], "--target", help="NAME=METRES absolute value"),
-             latent: list[str] = typer.Option([], "--latent", help="INDEX=VALUE free latent"),
-             sex: str = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
+             target: list[str] = typer.Option([], "--target", help="NAME=METRES absolute value "
+                                              "(within the population mean +-4 SD)"),
+             latent: list[str] = typer.Option([], "--latent", help="INDEX=VALUE free latent "
+                                              "(0..102, within +-5 SD of the entry)"),
+             hold: str = typer.Option("auto", "--hold", help="measurements not asked for that "
+                                      "are held: auto, all or none"),
+             local: bool = typer.Option(True, "--local/--global", help="confine arm and girth "
+                                        "edits to their body region"),
+             sex: Sex = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
              fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
-             collisions: str = COLL):
+             collisions: str = COLL, allow_poor: bool = ALLOW_POOR):
     """Fit a skin, change measurements locally (delta manipulation), post-process, export."""
-    import time as _time
-
-    from ..shape.edit import EditRequest
     from ..core.measure import format_table
+    from ..core.template import load_template
+    from ..shape.edit import HOLDS, EditConfig, EditRequest
 
-    t0 = _time.perf_counter()
-    check_format(fmt, glb=True)
+    t0 = time.perf_counter()
+    _check_common(out, fmt, json_path, method, collisions, device)
+    check_choice(hold, HOLDS, "hold policy")
     changes = {k: v for k, v in (("torso_length", torso_length), ("arm_length", arm_length),
                                  ("leg_length", leg_length), ("chest", chest), ("waist", waist),
                                  ("abdomen", abdomen), ("hip", hip)) if v is not None}
-    request = EditRequest(changes, _pairs(target, "--target", float),
-                          _pairs(latent, "--latent", float, key=int))
+    request = EditRequest(changes, _pairs(target, "--target"),
+                          _pairs(latent, "--latent", int, "INDEX=VALUE"))
     if not (request.changes or request.targets or request.latents):
-        raise TailorMeError("nothing to edit: give a measurement change, --target or --latent")
-    from ..core.measure import MEASUREMENTS
-
-    for k in request.targets:
-        if k not in MEASUREMENTS:
-            raise TailorMeError(f"unknown measurement {k!r} (known: {', '.join(MEASUREMENTS)})")
-    scan = _load_scan(skin)
-    pipe = _pipeline(sex, model, device, method, collisions)
-    typer.echo(f"fitting and editing {skin.name} ...", err=True)
-    oc = pipe.edit(scan, request)
+        raise InvalidInputError("nothing to edit: give a measurement change, --target or "
+                                "--latent")
+    card = _card(model, sex)
+    card.check_request(request)
+    scan, report = _load_scan(skin, load_template())
+    with Progress() as prog:
+        prog.stage("loading the model")
+        pipe = _pipeline(card, device, method, collisions, edit=EditConfig(hold=hold,
+                                                                            local=local))
+    oc = _run_job(pipe, lambda p: pipe.edit(scan, request, progress=p), skin.name)
     typer.echo(f"fit {oc.seconds['fit']:.2f} s (skin MAE {oc.skin_mae_mm:.2f} mm), edit "
                f"{oc.seconds['edit']:.2f} s, post-processing {oc.seconds['post']:.2f} s, "
                f"{oc.post.intersections} intersections", err=True)
     typer.echo(format_table(oc.before, oc.after))
     files = _write_outcome(out, "edit", oc, pipe.template, fmt)
-    _finish(oc.summary(), files, json_path, t0)
+    summary = {**oc.summary(), "input": report, "model": str(card.path)}
+    _finish(summary, files, json_path, t0)
+    return _gate(oc.quality["problems"], allow_poor)
 
 
-def _pairs(items: list[str], flag: str, cast, key=str) -> dict:
-    out = {}
-    for it in items:
-        name, sep, value = it.partition("=")
-        try:
-            if not sep:
-                raise ValueError
-            out[key(name.strip())] = cast(value)
-        except ValueError:
-            raise TailorMeError(f"{flag} {it!r}: expected NAME=VALUE") from None
-    return out
+def _body_bytes(template, fmt: str, bones: bool) -> float:
+    """Rough size of one body's files (skin, full wrap, bones) in ``fmt``, bytes."""
+    per_v, per_f = {"obj": (32, 24), "off": (32, 24), "ply": (24, 13), "glb": (12, 12)}[fmt]
+    v, f = 2 * len(template.mean_skin), 2 * len(template.skin_faces)
+    if bones:
+        v, f = v + len(template.bones.vertices), f + len(template.bones.faces)
+    return 1.2 * (v * per_v + f * per_f)
+
+
+PERSON_KEYS = ("latent", "measurements_after", "intersections", "wrap_vertices_outside_skin",
+               "quality", "seconds")
 
 
 @app.command("sample")
 def sample_cmd(out: Path = typer.Option(..., "-o", "--out", help="output folder"),
-               n: int = typer.Option(1, "--n", help="number of people"),
-               seed: int = typer.Option(0, "--seed"),
-               scale: float = typer.Option(1.0, "--scale", help="spread (1 = population SD)"),
-               sex: str = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
+               n: int = typer.Option(1, "--n", help=f"number of people (1-{MAX_SAMPLES})"),
+               seed: int = typer.Option(0, "--seed", help="random seed (0 or more)"),
+               scale: float = typer.Option(1.0, "--scale", help="spread (1 = population SD; "
+                                           "0-3)"),
+               sex: Sex = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
                fmt: str = FORMAT, json_path: Optional[Path] = JSON, collisions: str = COLL,
-               bones: bool = typer.Option(True, "--bones/--no-bones")):
-    """Draw new people from the model's latent distribution (post-processed layers)."""
-    import time as _time
+               bones: bool = typer.Option(True, "--bones/--no-bones"),
+               allow_poor: bool = ALLOW_POOR):
+    """Draw new people from the model's latent distribution (post-processed layers).
 
-    t0 = _time.perf_counter()
-    check_format(fmt, glb=True)
-    if n < 1:
-        raise TailorMeError(f"--n must be at least 1, got {n}")
-    pipe = _pipeline(sex, model, device, "fast", collisions, bones=bones)
-    files, people = [], []
-    with typer.progressbar(length=n, label=f"sampling {n} {sex} people", file=sys.stderr) as bar:
-        for i, oc in enumerate(pipe.sample(n, seed, scale, progress=lambda d, t: bar.update(1))):
-            files += _write_outcome(out, f"sample{i:04d}", oc, pipe.template, fmt)
+    Each body is written as it is made: its meshes, then ``sampleNNNN.json`` (its summary;
+    a body without one was interrupted). ``--json`` gets the summary of all at the end."""
+    from ..core.io import atomic_path, write_text_atomic
+    from ..core.template import load_template
+
+    t0 = time.perf_counter()
+    _check_common(out, fmt, json_path, "fast", collisions, device)
+    check_range("--n", n, 1, MAX_SAMPLES)
+    check_range("--seed", seed, 0, 2 ** 63 - 1)
+    check_range("--scale", scale, 0.0, 3.0)
+    template = load_template()
+    check_disk(out, n * _body_bytes(template, fmt, bones))
+    card = _card(model, sex)
+    with Progress() as prog:
+        prog.stage("loading the model")
+        pipe = _pipeline(card, device, "fast", collisions, bones=bones)
+    width = max(4, len(str(n - 1)))
+    stems, totals, failed = [], {"intersections": 0, "wrap_vertices_outside_skin": 0}, []
+    with Progress() as prog:
+        prog.bar(n, f"sampling {n} {card.sex} people")
+        for i, oc in enumerate(pipe.samples(n, seed, scale)):
+            stem = f"sample{i:0{width}d}"
+            files = _write_outcome(out, stem, oc, pipe.template, fmt)
             s = oc.summary()
-            people.append({k: s[k] for k in ("latent", "measurements_after", "intersections",
-                                              "wrap_vertices_outside_skin", "seconds")})
-    total = sum(p["intersections"] for p in people)
-    typer.echo(f"{n} people, {total} intersections in all")
-    _finish({"n": n, "seed": seed, "sex": sex, "intersections": total, "people": people},
-            files, json_path, t0)
+            person = {"id": stem, **{k: s[k] for k in PERSON_KEYS},
+                      "files": [f.name for f in files]}
+            write_text_atomic(out / f"{stem}.json", json.dumps(person))
+            stems.append(stem)
+            for k in totals:
+                totals[k] += s[k]
+            if not s["quality"]["passed"]:
+                failed.append(f"{stem}: {s['quality']['problems'][0]}")
+            prog.advance()
+    typer.echo(f"{n} people, {totals['intersections']} intersections in all")
+    head = {"n": n, "seed": seed, "scale": scale, "sex": str(card.sex), "model": str(card.path),
+            "format": fmt, **totals, "quality": {"passed": not failed, "failed": len(failed)},
+            "wall_seconds": time.perf_counter() - t0}
+    if json_path is not None:  # streamed from the bodies' own files: memory stays flat
+        with atomic_path(json_path) as tmp, open(tmp, "w") as fh:
+            fh.write(json.dumps(head)[:-1] + ', "people": [')
+            for k, stem in enumerate(stems):
+                fh.write(("," if k else "") + (out / f"{stem}.json").read_text())
+            fh.write("]}")
+    typer.echo(f"wrote {n} people to {out} in {head['wall_seconds']:.1f} s")
+    problems = ([f"{len(failed)} of {n} bodies fail the quality gate (first {failed[0]})"]
+                if failed else [])
+    return _gate(problems, allow_poor)
 
 
 cli_learn.register(app)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: run the app, turning user errors into one line and exit code 2."""
-    try:
-        rc = app(args=argv, prog_name="tailorme", standalone_mode=False)
-    except TailorMeError as exc:
-        typer.echo(f"tailorme: error: {exc}", err=True)
-        return 2
-    except typer.Exit as exc:
-        return exc.exit_code
-    except typer.Abort:
-        typer.echo("tailorme: aborted", err=True)
-        return 1
-    except Exception as exc:  # click usage errors carry their own exit code
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            return exc.exit_code
-        raise
-    return rc if isinstance(rc, int) else 0
+    """Entry point: the command in a worker process, errors as one line and an exit code
+    (:func:`tailorme.app.runner.main`)."""
+    return runner.main(app, sys.argv[1:] if argv is None else argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

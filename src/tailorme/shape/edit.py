@@ -39,7 +39,6 @@ import numpy as np
 from ..errors import InvalidInputError
 from ..core.layers import Layers, check_points
 from ..core.measure import measure_batch
-from ..population.stitch import DifferentialStitcher
 from ..core.template import N_SKIN, N_WRAP
 
 
@@ -224,9 +223,11 @@ class Editor:
         self._stitcher = None
 
     @property
-    def stitcher(self) -> DifferentialStitcher:
+    def stitcher(self):
         """Head stitcher (scan's head onto the edited body), factorised on first use."""
         if self._stitcher is None:
+            from ..population.stitch import DifferentialStitcher  # torch: not for the CLI checks
+
             self._stitcher = DifferentialStitcher(self.template, self.template.head)
         return self._stitcher
 
