@@ -40,7 +40,7 @@ class DemoResult:
 
 
 def foot_point(skin: np.ndarray) -> np.ndarray:
-    """(3,) midpoint of the two heel vertices on the floor (reference-viewer.md 1)."""
+    """(3,) midpoint of the two heel vertices (5283, 15901 of the template skin) on the floor."""
     return 0.5 * (skin[5283] + skin[15901])
 
 
