@@ -369,7 +369,7 @@ def cli_case(rng: np.random.Generator, pool, tmp: Path, k: int):
               put("--json", [str(tmp / "a_dir")])]
     scans = [lambda: state.__setitem__("scan", str(pick(pool["bad"]))),
              lambda: state.__setitem__("scan", None)]
-    outputs = [lambda: opts.pop("-o"), put("-o", [str(tmp / "a_file")])]
+    outputs = [lambda: opts.pop("-o", None), put("-o", [str(tmp / "a_file")])]
     choices = [put(pick(["--sex", "--format", "--device", "--collisions"]),
                    ["alien", "stl", "xyz", "tpu", "0"])]
     poisons = {

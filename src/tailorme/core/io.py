@@ -269,7 +269,8 @@ def _parse_stl(path: Path, data: bytes) -> Mesh:
     import trimesh
 
     try:
-        m = trimesh.load(_io.BytesIO(data), file_type="stl", process=False)
+        with np.errstate(all="ignore"):  # trimesh's normals of a corrupt file overflow
+            m = trimesh.load(_io.BytesIO(data), file_type="stl", process=False)
     except Exception as exc:  # trimesh raises whatever its parser hits on a corrupt file
         raise MeshFormatError(f"{path}: not a readable STL ({type(exc).__name__}: "
                               f"{str(exc)[:80]})") from None
