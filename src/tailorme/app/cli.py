@@ -30,6 +30,7 @@ import typer
 from ..core.sex import Sex
 from ..errors import InvalidInputError
 from . import cli_learn, runner
+from .view import view_cmd
 from .options import (ALLOW_POOR, COLL, DEVICE, FORMAT, JSON, METHOD, MODEL, SEX,
                       Progress, check_choice, check_device, check_disk, check_format,
                       check_output_dir, check_output_file, check_range)
@@ -375,6 +376,7 @@ def sample_cmd(out: Path = typer.Option(..., "-o", "--out", help="output folder"
 
 
 cli_learn.register(app)
+app.command("view")(view_cmd)  # tailorme view (app/view.py; viser is imported when it runs)
 
 
 def main(argv: list[str] | None = None) -> int:
