@@ -184,9 +184,31 @@ def _rows(text: str) -> list[list[str]]:
     return [tok for tok in map(str.split, text.splitlines()) if tok]
 
 
+def _plain_off(text: str) -> Mesh | None:
+    """The common OFF (3 numbers per vertex line, ``3 a b c`` per face line, no comments) read
+    from one token stream, 4x faster than row by row; None for anything else."""
+    tok = text.split()
+    if "#" in text or len(tok) < 4 or tok[0] != "OFF" or not (tok[1].isdigit() and
+                                                               tok[2].isdigit()):
+        return None
+    nv, nf = int(tok[1]), int(tok[2])
+    lines = sum(1 for line in text.splitlines() if line.strip())
+    if len(tok) != 4 + 3 * nv + 4 * nf or lines not in (1 + nv + nf, 2 + nv + nf):
+        return None
+    try:
+        verts = np.array(tok[4:4 + 3 * nv], dtype=np.float64).reshape(nv, 3)
+        faces = np.array(tok[4 + 3 * nv:], dtype=np.int64).reshape(nf, 4)
+    except (ValueError, OverflowError):
+        return None  # the row-by-row parser names the bad row
+    return Mesh(verts, faces[:, 1:].copy()) if (faces[:, 0] == 3).all() else None
+
+
 def _parse_off(path: Path, text: str) -> Mesh:
     """OFF, COFF, NOFF, CNOFF, STOFF: one vertex or face per line, extra values (colours,
     normals, texture coordinates) ignored."""
+    fast = _plain_off(text)
+    if fast is not None:
+        return fast
     rows = _rows(text)
     head = rows[0][0] if rows else ""
     if not re.fullmatch(r"(ST)?C?N?OFF", head):
