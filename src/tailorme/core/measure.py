@@ -457,6 +457,21 @@ def measure_batch(wraps=None, skins=None, template: Template | None = None) -> d
     return out
 
 
+def torso_girths_at(skins, levels, template: Template | None = None) -> np.ndarray:
+    """(B, L) girths (m) of the torso sections of skins (B, 23752, 3) at heights ``levels``
+    (B, L): the convex-hull perimeter of the torso (arms, hands and head removed) cut by the
+    plane y = level, as the four girths take it; NaN where the plane misses the torso's edges
+    (kept within 10 cm of the chest-to-hip bands on the mean)."""
+    rig = _rig(template or load_template())
+    skins = _check_batch("skins", skins, N_SKIN)
+    levels = np.asarray(levels, dtype=np.float64).reshape(len(skins), -1)
+    out = np.empty(levels.shape)
+    for s in range(0, len(skins), _CHUNK):
+        sec = _Sections(skins[s:s + _CHUNK], rig.edges)
+        out[s:s + _CHUNK] = _perimeter(*sec.cut(levels[s:s + _CHUNK]), _K_GIRTH, True)
+    return out
+
+
 def _single(batch: dict) -> dict:
     return {k: float(v[0]) for k, v in batch.items()}
 
