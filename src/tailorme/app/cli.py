@@ -310,6 +310,17 @@ def _body_bytes(template, fmt: str, bones: bool) -> float:
     return 1.2 * (v * per_v + f * per_f)
 
 
+def _release_memory() -> None:
+    """Hand the heap freed by the last body back to the system (glibc ``malloc_trim``): the
+    post-processing's factorisations fragment it, and RSS would creep from body to body."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass  # not glibc: nothing to trim
+
+
 PERSON_KEYS = ("latent", "measurements_after", "intersections", "wrap_vertices_outside_skin",
                "quality", "seconds")
 
@@ -358,6 +369,8 @@ def sample_cmd(out: Path = typer.Option(..., "-o", "--out", help="output folder"
                 totals[k] += s[k]
             if not s["quality"]["passed"]:
                 failed.append(f"{stem}: {s['quality']['problems'][0]}")
+            del oc, s, person
+            _release_memory()
             prog.advance()
     typer.echo(f"{n} people, {totals['intersections']} intersections in all")
     head = {"n": n, "seed": seed, "scale": scale, "sex": str(card.sex), "model": str(card.path),
