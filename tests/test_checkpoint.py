@@ -35,7 +35,7 @@ def template_mean(template):
 def saved(net, template, tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "model.safetensors"
     prov = C.provenance(["tailorme", "train", "--epochs", "3"], seed=7, epochs=3,
-                        hyperparameters={"lr": 1e-4}, population_source="/data/pop")
+                        hyperparameters={"lr": 1e-4}, population={"source": "pop"})
     C.save_checkpoint(path, net, template, sex="male", provenance=prov, extra={"val": 1.5})
     return path
 
@@ -54,7 +54,7 @@ def test_round_trip_bitwise(net, saved, template):
     assert tuple(m["measurements"]) == net.config.measurements == ck.measurements
     np.testing.assert_allclose(m["measurement_std"], net.m_std.numpy())
     assert ck.provenance["command"] == ["tailorme", "train", "--epochs", "3"]
-    assert ck.provenance["seed"] == 7 and ck.provenance["population_source"] == "/data/pop"
+    assert ck.provenance["seed"] == 7 and ck.provenance["population"] == {"source": "pop"}
     assert ck.provenance["date"] and "git_commit" in ck.provenance
     assert m["extra"] == {"val": 1.5}
     assert C.read_meta(saved)["sha256"] == m["sha256"]
@@ -192,3 +192,75 @@ def test_dataloader_worker_batches_match(mean, template):
         ref = ds[b["step"]]
         assert torch.equal(b["x"], ref["x"]) and torch.equal(b["m"], ref["m"])
         assert torch.equal(b["quads"], ref["quads"])
+
+
+def _edit_meta(data: bytes, edit) -> bytes:
+    """The safetensors bytes with the tailorme JSON changed by ``edit(doc)``, checksums kept."""
+    import json
+    import struct
+
+    n = struct.unpack("<Q", data[:8])[0]
+    header = json.loads(data[8:8 + n])
+    doc = json.loads(header["__metadata__"]["tailorme"])
+    edit(doc)
+    header["__metadata__"]["tailorme"] = json.dumps(doc, sort_keys=True)
+    raw = json.dumps(header).encode()
+    raw += b" " * (-len(raw) % 8)
+    return struct.pack("<Q", len(raw)) + raw + data[8 + n:]
+
+
+def test_edited_metadata_is_caught(saved, template, tmp_path):
+    """Sex, measurement statistics, the population recipe: a changed value without a new
+    checksum gives one line "checkpoint ... has been modified", from both readers."""
+    data = saved.read_bytes()
+    same = tmp_path / "same.safetensors"
+    same.write_bytes(_edit_meta(data, lambda d: None))  # rewritten header, nothing changed
+    assert C.load_checkpoint(same, template).sex == "male"
+
+    def sex(d):
+        d["sex"] = "female"
+
+    def stats(d):
+        d["measurement_std"][2] *= 1.01
+
+    def recipe(d):
+        d["provenance"]["population"] = {"recipe": {"recipe": "anny-population/1", "seed": 1}}
+
+    def checksum_dropped(d):
+        del d["meta_sha256"]
+
+    for edit in (sex, stats, recipe, checksum_dropped):
+        p = tmp_path / f"{edit.__name__}.safetensors"
+        p.write_bytes(_edit_meta(data, edit))
+        _one_line_error(p, template, "has been modified")
+        with pytest.raises(TailorMeError, match=f"checkpoint {p} has been modified"):
+            C.read_meta(p)
+
+
+def test_shipped_models_carry_a_recipe_and_no_machine_paths(template):
+    """The shipped weights and their evaluation files name no path of the machine that made
+    them; the weights record their training population by its recipe and split hashes."""
+    import json
+    import re
+    from pathlib import Path
+
+    import tailorme
+    from tailorme.population.anny import RECIPE
+
+    folder = Path(tailorme.__file__).parent / "weights"
+    files = sorted(folder.iterdir())
+    assert {p.name for p in files} >= {"female.safetensors", "male.safetensors",
+                                       "female-eval.json", "male-eval.json"}
+    for p in files:
+        assert not re.search(rb"/tmp|/home|/root|/work|/Users", p.read_bytes()), p.name
+    for sex in ("female", "male"):
+        ck = C.load_checkpoint(folder / f"{sex}.safetensors", template)
+        pop = ck.provenance["population"]
+        assert pop["recipe"]["recipe"] == RECIPE and pop["recipe"]["sex"] == sex
+        assert pop["recipe"]["n"] == 200 and pop["recipe"]["seed"] == 0
+        assert pop["recipe"]["template_hash"] == template.hash
+        assert pop["hashes"]["train"] == ck.provenance["population_hash"]
+        assert pop["counts"] == {"train": 117, "val": 41, "test": 42}
+        ev = json.loads((folder / f"{sex}-eval.json").read_text())
+        assert ev["population"]["hash"] == pop["hashes"]["test"] and ev["n_samples"] == 42
+        assert ck.meta["extra"]["evaluation"]["mae_mm"] == ev["mae_mm"]

@@ -62,3 +62,164 @@ def test_folder_needs_sex(tmp_path, template, mean):
     assert rep.loaded == ("a",) and pop.subjects[0].split in ("train", "val", "test")
     with pytest.raises(InvalidInputError, match="unknown split"):
         pop.split("holdout")
+
+
+# --------------------------------------------------------------------------------------------
+# crash-safe folder builds (PopulationFolder)
+
+RECIPE = {"recipe": "test-recipe/1", "sex": "female", "n": 4, "seed": 0}
+
+
+def _subjects(bodies, ids):
+    return [Subject(f"p{i}", "female", bodies[i % len(bodies)], {"i": i}, "train") for i in ids]
+
+
+def test_population_folder_is_unloadable_until_finished(tmp_path, template, bodies):
+    from tailorme.population.subjects import PopulationFolder
+
+    out = tmp_path / "pop"
+    f = PopulationFolder.open(out, RECIPE, template)
+    assert f.done == set() and not f.complete
+    f.add(_subjects(bodies, [0, 1]), {"p0": {"waist": 0.7}})
+    with pytest.raises(InvalidInputError, match=r"unfinished population build \(2 of 4"):
+        load_folder(out, template)
+    with pytest.raises(Exception, match="2 of 4 subjects built"):
+        f.finish({})
+    # a rerun of the same recipe resumes; leftovers of a killed atomic write are removed
+    (out / ".p2_skin.ply.abc123.tmp").write_bytes(b"half a file")
+    again = PopulationFolder.open(out, RECIPE, template)
+    assert again.done == {"p0", "p1"} and not (out / ".p2_skin.ply.abc123.tmp").exists()
+    again.add(_subjects(bodies, [2, 3]), {})
+    again.finish({"source": "test"})
+    pop, report = load_folder(out, template)
+    assert report.loaded == ("p0", "p1", "p2", "p3") and not report.rejected
+    assert pop.meta["recipe"] == RECIPE and pop.measurements["p0"] == {"waist": 0.7}
+    assert np.array_equal(pop.by_id("p3").layers.skin, bodies[0].skin)
+    part = PopulationFolder.open(out, RECIPE, template).load(["p1"])
+    assert [s.id for s in part] == ["p1"] and part.subjects[0].params == {"i": 1}
+
+
+def test_population_folder_refuses_other_contents(tmp_path, template, bodies):
+    from tailorme.population.subjects import PopulationFolder
+
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "notes.txt").write_text("mine")
+    with pytest.raises(InvalidInputError, match="not empty and not a population"):
+        PopulationFolder.open(junk, RECIPE, template)
+    assert sorted(p.name for p in junk.iterdir()) == ["notes.txt"]
+    PopulationFolder.open(tmp_path / "a", RECIPE, template)
+    with pytest.raises(InvalidInputError, match=r"holds test-recipe/1 female n=4 seed=0, "
+                                                r"another recipe \(seed 0 -> 1\)"):
+        PopulationFolder.open(tmp_path / "a", dict(RECIPE, seed=1), template)
+    with pytest.raises(InvalidInputError, match="--format ply, not obj"):
+        PopulationFolder.open(tmp_path / "a", RECIPE, template, fmt="obj")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(InvalidInputError, match="not a folder"):
+        PopulationFolder.open(tmp_path / "file", RECIPE, template)
+    # a saved population (no recipe) is not a build of this recipe either
+    Population("female", tuple(_subjects(bodies, [0])), {}).save(tmp_path / "saved", template)
+    with pytest.raises(InvalidInputError, match="holds a population without a recipe"):
+        PopulationFolder.open(tmp_path / "saved", RECIPE, template)
+
+
+_WRITER = """
+import sys, time
+import numpy as np
+from tailorme.core.layers import Layers
+from tailorme.core.template import load_template
+from tailorme.population.subjects import PopulationFolder, Subject
+T = load_template()
+f = PopulationFolder.open(sys.argv[1], {recipe!r}, T)
+mean = Layers.mean(T)
+print("ready", flush=True)
+for i in range(int(sys.argv[2])):
+    sid = f"p{{i}}"
+    if sid in f.done:
+        continue
+    time.sleep(0.1)  # the time a real subject takes to make
+    ly = mean.scaled([1 + 0.01 * i, 1, 1])
+    f.add([Subject(sid, "female", ly, {{"i": i}}, "train")], {{sid: {{"k": float(i)}}}})
+f.finish({{}})
+print("done")
+"""
+
+
+def test_population_folder_survives_sigkill(tmp_path, template):
+    """A writer process killed by SIGKILL at random moments, rerun each time: every state in
+    between is refused by load_folder or loads whole; the finished folder equals an
+    uninterrupted build file by file."""
+    import subprocess
+    import sys
+    import time
+
+    n = 12
+    recipe = dict(RECIPE, n=n)
+    script = _WRITER.format(recipe=recipe)
+
+    def start(out):
+        return subprocess.Popen([sys.executable, "-c", script, str(out), str(n)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    ref = tmp_path / "ref"
+    out, err = start(ref).communicate(timeout=120)
+    assert out.split() == ["ready", "done"], err
+    rng = np.random.default_rng(4)
+    out = tmp_path / "killed"
+    kills = []  # subjects in the folder after each kill
+    for attempt in range(20):
+        proc = start(out)
+        assert proc.stdout.readline().strip() == "ready"
+        try:
+            proc.wait(timeout=rng.uniform(0.0, 0.06 * n))
+        except subprocess.TimeoutExpired:
+            proc.kill()  # SIGKILL
+            proc.wait()
+            kills.append(len(json.loads((out / "population.json").read_text())["subjects"]))
+        if (out / "population.json").is_file():
+            try:
+                pop, rep = load_folder(out, template)
+            except InvalidInputError as exc:
+                assert "unfinished population build" in str(exc)
+            else:
+                assert len(pop) == n and not rep.rejected
+        if proc.returncode == 0:
+            break
+    assert proc.returncode == 0 and sum(0 < k < n for k in kills) >= 2, kills
+    names = sorted(p.name for p in ref.iterdir())
+    assert names == sorted(p.name for p in out.iterdir())
+    for name in names:
+        assert (ref / name).read_bytes() == (out / name).read_bytes(), name
+
+
+def test_population_build_cli_refuses_a_foreign_folder(tmp_path):
+    """Before any generation: a folder that is not a population, or a build of other
+    arguments, is refused with one line and left as it was."""
+    import subprocess
+    import sys
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "tailorme.app.cli", "population", "build",
+                               "--sex", "male", "--n", "2", *map(str, args)],
+                              capture_output=True, text=True, timeout=300)
+
+    def one_line(res, words):
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert res.returncode == 2 and len(lines) == 1, res.stderr
+        assert lines[0].startswith("tailorme: error:") and words in lines[0], lines[0]
+
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "holiday.jpg").write_bytes(b"\xff\xd8")
+    one_line(run("--out", junk), "not empty and not a population")
+    assert [p.name for p in junk.iterdir()] == ["holiday.jpg"]
+    from tailorme.core.template import load_template
+    from tailorme.population.anny import PopulationConfig
+    from tailorme.population.subjects import PopulationFolder
+
+    T = load_template()
+    other = tmp_path / "other"
+    PopulationFolder.open(other, PopulationConfig(sex="male", n=2, seed=5).recipe(T), T)
+    before = (other / "population.json").read_text()
+    one_line(run("--out", other, "--seed", "0"), "another recipe (seed 5 -> 0)")
+    assert (other / "population.json").read_text() == before

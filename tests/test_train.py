@@ -152,6 +152,11 @@ def test_train_resume_after_kill_and_evaluate(pop, template, tmp_path):
     for k in keys[3:]:
         assert np.isfinite(out[k]), k
     assert 0 < out["wrap_mae_mm"] < 100 and out["max_vertex_error_mm"] >= out["skin_mae_mm"]
+    # the checkpoint names its population by split hashes (no recipe: a population of its own)
+    trained = ck.provenance["population"]
+    assert trained["recipe"] is None and trained["counts"] == {"train": 4, "val": 1, "test": 2}
+    assert out["population"]["hash_matches"] is True
+    assert out["checkpoint"] == {"file": "model.safetensors", "sha256": ck.meta["sha256"]}
     assert json.loads((tmp_path / "eval.json").read_text())["n_samples"] == 2
     assert (tmp_path / "eval.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -169,12 +174,13 @@ def _free_port():
 
 
 def test_ddp_two_processes(pop, template, tmp_path):
-    """torchrun, 2 CPU processes (gloo), Q = 1 quadruplet per rank (8 samples per step), 2 steps."""
+    """torchrun running the CLI's train, 2 CPU processes (gloo), Q = 1 quadruplet per rank
+    (8 samples per step), 2 steps."""
     pop.save(tmp_path / "pop", template)
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes=1", "--nproc_per_node=2",
-           "--master-addr=127.0.0.1", f"--master-port={_free_port()}", "-m", "tailorme.learn.train",
-           "--population", str(tmp_path / "pop"), "--sex", "female", "--epochs", "1",
+           "--master-addr=127.0.0.1", f"--master-port={_free_port()}", "-m", "tailorme.app.cli",
+           "train", "--population", str(tmp_path / "pop"), "--sex", "female", "--epochs", "1",
            "--steps-per-epoch", "2", "--quads", "1", "--out", str(out), "--quiet"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env)
@@ -184,4 +190,59 @@ def test_ddp_two_processes(pop, template, tmp_path):
     assert res["ddp_max_param_diff"] == 0.0  # identical parameters on both ranks
     ck = C.load_checkpoint(out / "model.safetensors", template)
     assert ck.provenance["world_size"] == 2
+    assert ck.provenance["command"][:2] == ["tailorme", "train"]
     assert ck.provenance["command"][-1] == "--quiet" and "--population" in ck.provenance["command"]
+    assert ck.provenance["population"]["source"] == "pop"
+
+
+@pytest.mark.slow
+def test_train_cli_killed_by_sigkill_resumes_to_the_same_weights(pop, template, tmp_path):
+    """``tailorme train`` killed by SIGKILL at random moments (after its first training
+    state), rerun with the same arguments until it finishes: the final weights equal an
+    uninterrupted run's (float noise at most). 6 steps over 2 epochs, a state every step."""
+    import time
+
+    pop.save(tmp_path / "pop", template)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+
+    def start(out):
+        cmd = [sys.executable, "-m", "tailorme.app.cli", "train", "--population",
+               str(tmp_path / "pop"), "--sex", "female", "--epochs", "2",
+               "--steps-per-epoch", "3", "--quads", "1", "--checkpoint-every", "1",
+               "--seed", "2", "--out", str(out), "--quiet"]
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+    full = start(tmp_path / "full")
+    assert full.wait(timeout=600) == 0, full.stderr.read()[-3000:]
+    rng = np.random.default_rng(9)
+    out = tmp_path / "killed"
+    state = out / "state.safetensors"
+    kills = []  # step of the last state at each kill
+    for attempt in range(5):
+        proc = start(out)
+        # wait for a state newer than the one the run starts from, then kill a moment later
+        before = state.stat().st_mtime_ns if state.exists() else 0
+        t0 = time.monotonic()
+        while proc.poll() is None and time.monotonic() - t0 < 300:
+            if state.exists() and state.stat().st_mtime_ns != before:
+                break
+            time.sleep(0.05)
+        time.sleep(rng.uniform(0.0, 2.0))
+        if attempt < 4 and proc.poll() is None:  # then let it finish
+            proc.kill()  # SIGKILL
+            proc.wait()
+            kills.append(C.read_meta(state)["counters"]["step"])
+        else:
+            proc.wait(timeout=600)
+            assert proc.returncode == 0, proc.stderr.read()[-3000:]
+            break
+    print("step of the last state at each kill:", kills)
+    assert proc.returncode == 0 and len(kills) >= 2, kills
+    done = json.loads((out / "result.json").read_text())
+    assert done["finished"] and done["step"] == 6
+    for name in ("model.safetensors", "best.safetensors"):
+        a, b = _params(tmp_path / "full" / name, template), _params(out / name, template)
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
+    rows = [list(csv.DictReader(open(d / "metrics.csv"))) for d in (tmp_path / "full", out)]
+    assert [(r["kind"], r["step"]) for r in rows[0]] == [(r["kind"], r["step"]) for r in rows[1]]

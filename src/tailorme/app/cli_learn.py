@@ -1,49 +1,98 @@
-"""``tailorme population``, ``train`` and ``evaluate``: the data and learning commands."""
+"""``tailorme population``, ``train``, ``evaluate`` and ``ship``: the data and learning commands.
+
+Each command checks its arguments, then calls the library function that does the work
+(:func:`tailorme.population.anny.build_folder`, :func:`tailorme.learn.train.train`,
+:func:`tailorme.learn.evaluate.evaluate`, :func:`tailorme.shape.model.ship`). User errors are
+raised as :class:`~tailorme.errors.TailorMeError`; the app's one handler prints them as one line.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from ..errors import TailorMeError
-from .options import check_format
+from ..core.sex import Sex
+from ..errors import InvalidInputError, TailorMeError
+from .options import DEVICE, JSON, REQUIRED_SEX, check_format
 
-population_app = typer.Typer(no_args_is_help=True, help="Build and inspect populations.")
+population_app = typer.Typer(no_args_is_help=False, help="Build and inspect populations.")
+
+#: Bounds of ``population build`` (ids have four digits; a batch of 256 bodies needs ~4 GB).
+MAX_SUBJECTS, MAX_BATCH = 10_000, 256
+
+
+@contextlib.contextmanager
+def _progress(label: str):
+    """``progress(done, total)`` drawing a bar on stderr."""
+    state = {"bar": None, "last": 0}
+
+    def update(done: int, total: int) -> None:
+        if state["bar"] is None:
+            state["bar"] = typer.progressbar(length=total, label=label, file=sys.stderr)
+            state["bar"].__enter__()
+        state["bar"].update(done - state["last"])
+        state["last"] = done
+
+    try:
+        yield update
+    finally:
+        if state["bar"] is not None:
+            state["bar"].__exit__(None, None, None)
+
+
+def _check_output_file(path: Path, flag: str) -> None:
+    if path.is_dir():
+        raise InvalidInputError(f"{flag} {path}: is a folder, expected a file name")
+    parent = path.parent if str(path.parent) else Path(".")
+    if parent.exists() and not os.access(parent, os.W_OK):
+        raise InvalidInputError(f"{flag} {path}: folder {parent} is not writable")
+
+
+# --------------------------------------------------------------------------------------------
+# population
 
 
 @population_app.command("build")
 def population_build(
-        sex: str = typer.Option(..., "--sex", help="male or female"),
-        n: int = typer.Option(200, "--n", help="number of subjects"),
+        sex: Sex = REQUIRED_SEX,
+        n: int = typer.Option(200, "--n", help=f"number of subjects (1-{MAX_SUBJECTS})"),
         seed: int = typer.Option(0, "--seed", help="random seed (the build is deterministic)"),
-        out: Path = typer.Option(..., "--out", help="output folder"),
-        fmt: str = typer.Option("ply", "--format", help="mesh format: ply, obj or off")):
-    """Generate an open population of skeleton/skin pairs from the Anny body model."""
-    from ..population.anny import PopulationConfig, build_population
-    from ..population.subjects import describe, population_values, summary_figure
+        out: Path = typer.Option(..., "--out", help="output folder (new, empty, or an "
+                                 "unfinished build of the same arguments, which is resumed)"),
+        fmt: str = typer.Option("ply", "--format", help="mesh format: ply, obj or off"),
+        batch: int = typer.Option(32, "--batch", help="bodies per Anny batch (part of the "
+                                  "recipe: it fixes the bits of the result)")):
+    """Generate an open population of skeleton/skin pairs from the Anny body model.
+
+    Subjects are written as they are made; a killed build rerun with the same arguments
+    resumes, and an unfinished folder never loads as a population."""
     from ..core.template import load_template
+    from ..population.anny import PopulationConfig, build_folder
+    from ..population.subjects import PopulationFolder, describe, population_values
+    from ..population.subjects import summary_figure
 
     check_format(fmt)
-    if sex not in ("male", "female"):
-        raise TailorMeError(f"unknown sex {sex!r} (use male or female)")
-    if n < 1:
-        raise TailorMeError(f"--n must be at least 1, got {n}")
+    if not 1 <= n <= MAX_SUBJECTS:
+        raise InvalidInputError(f"--n must be between 1 and {MAX_SUBJECTS}, got {n}")
+    if seed < 0:
+        raise InvalidInputError(f"--seed must be 0 or more, got {seed}")
+    if not 1 <= batch <= MAX_BATCH:
+        raise InvalidInputError(f"--batch must be between 1 and {MAX_BATCH}, got {batch}")
     template = load_template()
-    config = PopulationConfig(sex=sex, n=n, seed=seed)
-    with typer.progressbar(length=n, label=f"building {n} {sex} subjects",
-                           file=sys.stderr) as bar:
-        last = [0]
-
-        def progress(done, total):
-            bar.update(done - last[0])
-            last[0] = done
-
-        pop = build_population(template, config, progress)
-    pop.save(out, template, fmt=fmt)
+    config = PopulationConfig(sex=sex.value, n=n, seed=seed, batch=batch)
+    # refuses a folder of something else, before the (long) set-up of the generator
+    folder = PopulationFolder.open(out, config.recipe(template), template, fmt)
+    if folder.done:
+        typer.echo(f"resuming: {len(folder.done)} of {n} subjects already in {out}", err=True)
+    with _progress(f"building {n} {sex.value} subjects") as progress:
+        folder = build_folder(template, config, out, fmt, progress=progress)
+    pop = folder.load()
     values = population_values(pop, template)  # measured once for the figure and the table
     summary_figure(pop, template, out / "population.png", values)
     _print_stats(describe(pop, template, values))
@@ -52,15 +101,18 @@ def population_build(
 
 @population_app.command("stats")
 def population_stats(folder: Path = typer.Argument(..., help="population folder"),
-                     sex: Optional[str] = typer.Option(None, "--sex", help="if no population.json"),
-                     json_path: Optional[Path] = typer.Option(None, "--json")):
+                     sex: Optional[Sex] = typer.Option(None, "--sex", case_sensitive=False,
+                                                       help="if no population.json"),
+                     json_path: Optional[Path] = JSON):
     """Print the distributions of stature, BMI and the seven measurements of a population."""
     from ..core.io import write_text_atomic
-    from ..population.subjects import describe, load_folder
     from ..core.template import load_template
+    from ..population.subjects import describe, load_folder
 
+    if json_path is not None:
+        _check_output_file(json_path, "--json")
     template = load_template()
-    pop, report = load_folder(folder, template, sex=sex)
+    pop, report = load_folder(folder, template, sex=sex.value if sex else None)
     for name, why in report.rejected.items():
         typer.echo(f"rejected {name}: {why}", err=True)
     if not len(pop):
@@ -69,23 +121,6 @@ def population_stats(folder: Path = typer.Argument(..., help="population folder"
     _print_stats(stats)
     if json_path is not None:
         write_text_atomic(json_path, json.dumps(stats, indent=2))
-
-
-_FORWARD = {"allow_extra_args": True, "ignore_unknown_options": True, "help_option_names": []}
-
-
-def train_cmd(ctx: typer.Context):
-    """Train a TailorMe model (options: python -m tailorme.learn.train --help)."""
-    from ..learn.train import main as train_main
-
-    raise typer.Exit(train_main(list(ctx.args)))
-
-
-def evaluate_cmd(ctx: typer.Context):
-    """Evaluate a checkpoint: CKPT [--split test] [--json PATH] [--png PATH] [--population DIR]."""
-    from ..learn.evaluate import main as evaluate_main
-
-    raise typer.Exit(evaluate_main(list(ctx.args)))
 
 
 def _print_stats(stats: dict) -> None:
@@ -99,8 +134,141 @@ def _print_stats(stats: dict) -> None:
         typer.echo(f"{name:<16}{cells}  {unit}")
 
 
+# --------------------------------------------------------------------------------------------
+# learning
+
+
+def train_cmd(
+        population: Path = typer.Option(..., "--population", help="population folder "
+                                        "(population.json + <id>_skin/_wrap meshes)"),
+        sex: Sex = REQUIRED_SEX,
+        out: Path = typer.Option(..., "--out", help="run folder (resumed if it holds a state)"),
+        epochs: Optional[int] = typer.Option(None, "--epochs", help="default: the paper's"),
+        lr: Optional[float] = typer.Option(None, "--lr", help="learning rate (default: paper)"),
+        beta: Optional[float] = typer.Option(None, "--beta", help="weight of L_Q (paper)"),
+        lam: Optional[float] = typer.Option(None, "--lam", help="off-diagonal weight (paper)"),
+        quads: int = typer.Option(8, "--quads", help="quadruplets per batch (Q)"),
+        steps_per_epoch: Optional[int] = typer.Option(None, "--steps-per-epoch"),
+        max_steps: Optional[int] = typer.Option(None, "--max-steps",
+                                                help="stop (resumable) after this many steps"),
+        seed: int = typer.Option(0, "--seed"),
+        checkpoint_every: int = typer.Option(100, "--checkpoint-every",
+                                             help="steps between training states"),
+        workers: int = typer.Option(0, "--workers", help="DataLoader worker processes"),
+        cache: Optional[Path] = typer.Option(None, "--cache",
+                                             help="folder for cached generated samples"),
+        device: str = DEVICE,
+        normalize_by_batch: bool = typer.Option(False, "--normalize-by-batch",
+                                                help="divide the cross-correlation by the "
+                                                "number of pairs (paper silent)"),
+        quiet: bool = typer.Option(False, "--quiet")):
+    """Train a TailorMe model (resumable; under torchrun one process per rank, DDP)."""
+    from ..core.template import load_template
+    from ..learn.train import TrainConfig, train
+    from ..population.subjects import load_folder
+
+    cfg = TrainConfig(sex=sex.value, epochs=epochs, lr=lr, beta=beta, lam=lam,
+                      quads_per_batch=quads, steps_per_epoch=steps_per_epoch,
+                      max_steps=max_steps, seed=seed, checkpoint_every=checkpoint_every,
+                      num_workers=workers, cache_dir=str(cache) if cache else None,
+                      device=device, quiet=quiet, normalize_by_batch=normalize_by_batch)
+    cfg.resolved()  # every setting checked before the population is read
+    if out.exists() and not out.is_dir():
+        raise InvalidInputError(f"--out {out}: exists and is not a folder")
+    main = int(os.environ.get("RANK", "0")) == 0
+    try:
+        template = load_template()
+        pop, report = load_folder(population, template, sex=sex.value)
+        for name, why in report.rejected.items():
+            if main:
+                typer.echo(f"skipped {name}: {why}", err=True)
+        res = train(cfg, pop, template, out, population_source=population.resolve().name,
+                    command=["tailorme", *sys.argv[1:]])
+    finally:
+        _dist_teardown()
+    if main and not quiet:
+        typer.echo(json.dumps({k: res[k] for k in ("out_dir", "finished", "step",
+                                                   "best_val_mae_mm", "ddp_max_param_diff")}))
+
+
+def _dist_teardown() -> None:
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        import torch.distributed as dist
+
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _population_for(ck, population: Optional[Path], template, splits, what: str):
+    """``--population DIR``, else the checkpoint's training population rebuilt by its recipe."""
+    from ..learn.evaluate import training_population
+    from ..population.subjects import load_folder
+
+    if population is not None:
+        return load_folder(population, template, sex=ck.sex)[0]
+    # what the body model's libraries print on loading goes to stderr: stdout is the JSON
+    with _progress(f"rebuilding the {what} subjects from the checkpoint's recipe") as progress, \
+            contextlib.redirect_stdout(sys.stderr):
+        return training_population(ck, template, splits, progress)
+
+
+def evaluate_cmd(
+        checkpoint: Path = typer.Argument(..., help="model checkpoint (.safetensors)"),
+        population: Optional[Path] = typer.Option(
+            None, "--population", help="population folder (default: rebuild the checkpoint's "
+            "training population from its recipe, cached in $TAILORME_CACHE)"),
+        split: str = typer.Option("test", "--split", help="train, val or test"),
+        json_path: Optional[Path] = JSON,
+        png: Optional[Path] = typer.Option(None, "--png", help="skin error heatmap PNG")):
+    """Metrics of a checkpoint on a population split (paper 6.2), printed as JSON."""
+    from ..core.template import load_template
+    from ..learn.checkpoint import load_checkpoint
+    from ..learn.evaluate import evaluate
+    from ..population.subjects import SPLITS
+
+    if split not in SPLITS:
+        raise InvalidInputError(f"unknown split {split!r} (use {', '.join(SPLITS)})")
+    for path, flag in ((json_path, "--json"), (png, "--png")):
+        if path is not None:
+            _check_output_file(path, flag)
+    template = load_template()
+    ck = load_checkpoint(checkpoint, template)
+    pop = _population_for(ck, population, template, (split,), split)
+    res = evaluate(ck, pop, split, json_path, png, template=template)
+    typer.echo(json.dumps(res, indent=1))
+
+
+def ship_cmd(
+        checkpoint: Path = typer.Argument(..., help="trained checkpoint (.safetensors)"),
+        out: Path = typer.Option(..., "--out", help="shipped model file"),
+        eval_json: Optional[Path] = typer.Option(None, "--eval-json",
+                                                 help="evaluation JSON to embed"),
+        population: Optional[Path] = typer.Option(
+            None, "--population", help="training population folder (default: rebuilt from "
+            "the checkpoint's recipe)")):
+    """Add the latent Gaussian of the training subjects to a checkpoint: a shipped model."""
+    from ..core.template import load_template
+    from ..learn.checkpoint import load_checkpoint
+    from ..shape.model import ship
+
+    _check_output_file(out, "--out")
+    evaluation = None
+    if eval_json is not None:
+        try:
+            evaluation = json.loads(eval_json.read_text())
+        except OSError as exc:
+            raise InvalidInputError(f"--eval-json {eval_json}: {exc.strerror or exc}") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InvalidInputError(f"--eval-json {eval_json}: not valid JSON ({exc})") from None
+    template = load_template()
+    ck = load_checkpoint(checkpoint, template)
+    pop = _population_for(ck, population, template, ("train",), "training")
+    typer.echo(ship(checkpoint, pop, out, template, evaluation))
+
+
 def register(app: typer.Typer) -> None:
     """Add these commands to the main app."""
     app.add_typer(population_app, name="population")
-    app.command("train", context_settings=_FORWARD, add_help_option=False)(train_cmd)
-    app.command("evaluate", context_settings=_FORWARD, add_help_option=False)(evaluate_cmd)
+    app.command("train")(train_cmd)
+    app.command("evaluate")(evaluate_cmd)
+    app.command("ship")(ship_cmd)

@@ -9,8 +9,14 @@ Model checkpoint (:func:`save_checkpoint`, :func:`load_checkpoint`): ``model.*``
 the :class:`~tailorme.learn.network.TailorMeNet` state dict (weights and the normalisation buffers
 ``x_mean``, ``x_std``, ``m_mean``, ``m_std``); the JSON holds ``format``, ``sex``, the model
 config, the measurement names and their statistics, the hierarchy key and config, the template
-hash, a sha256 of the tensor bytes, the provenance (command, git commit, seed, epochs,
-hyperparameters, date, population source) and free-form ``extra`` (e.g. validation metrics).
+hash, the provenance (command, git commit, seed, epochs, hyperparameters, date, and the
+training population by its recipe and split hashes, never a path) and free-form ``extra``
+(e.g. validation metrics).
+
+Integrity: ``sha256`` is the digest of the tensor bytes and ``meta_sha256`` the digest of the
+document itself (its canonical JSON without that field), so a changed tensor or a changed
+metadata value (sex, measurement statistics, recipe, ...) is caught on loading. The checksums
+guard against accidents and careless edits, not against someone who recomputes them.
 
 Training state (:func:`save_state`, :func:`load_state`): model tensors as above, the optimizer
 state flattened to ``optim.<param index>.<name>`` tensors (``param_groups`` in the JSON), RNG
@@ -62,12 +68,21 @@ def _digest(tensors: dict[str, torch.Tensor]) -> str:
     return h.hexdigest()
 
 
+def meta_digest(doc: dict) -> str:
+    """sha256 of ``doc``'s canonical JSON (sorted keys, no spaces) without ``meta_sha256``."""
+    body = json.loads(json.dumps({k: v for k, v in doc.items() if k != "meta_sha256"}))
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def write_tensors(path: str | os.PathLike, tensors: dict[str, torch.Tensor], doc: dict) -> Path:
-    """Write ``tensors`` and the JSON ``doc`` (gets ``sha256`` of the tensors) atomically."""
+    """Write ``tensors`` and the JSON ``doc`` atomically; ``doc`` gets ``sha256`` (of the
+    tensors) and ``meta_sha256`` (of itself)."""
     from safetensors.torch import save
 
     tensors = {k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}
     doc = dict(doc, sha256=_digest(tensors))
+    doc["meta_sha256"] = meta_digest(doc)
     data = save(tensors, metadata={META_KEY: json.dumps(doc, sort_keys=True)})
     path = Path(path)
     with atomic_path(path) as tmp:
@@ -91,6 +106,9 @@ def _header(path: Path, data: bytes) -> dict:
         raise CheckpointError(f"{path}: not a tailorme checkpoint (corrupt header)") from None
     if not isinstance(doc, dict):
         raise CheckpointError(f"{path}: not a tailorme checkpoint (corrupt header)")
+    if doc.get("meta_sha256") != meta_digest(doc):
+        raise CheckpointError(f"checkpoint {path} has been modified (its metadata does not "
+                              "match its checksum)")
     return doc
 
 
@@ -151,8 +169,9 @@ def git_commit(cwd: str | os.PathLike | None = None) -> str | None:
 
 
 def provenance(command: list[str] | str | None = None, **fields) -> dict:
-    """Provenance record: command (default ``sys.argv``), git commit, date (UTC), versions."""
-    cmd = command if command is not None else [sys.executable, *sys.argv]
+    """Provenance record: command (default ``sys.argv`` with the program's name, not its path),
+    git commit, date (UTC), versions."""
+    cmd = command if command is not None else [Path(sys.argv[0]).name, *sys.argv[1:]]
     import tailorme
 
     return {"command": cmd if isinstance(cmd, str) else list(map(str, cmd)),
@@ -174,6 +193,8 @@ class Checkpoint:
     meta: dict = field(default_factory=dict)
     #: tensors stored beside the model's (e.g. ``latent.mean``, ``latent.cov`` of shipped models)
     tensors: dict = field(default_factory=dict)
+    #: the file it was loaded from
+    path: Path | None = None
 
     @property
     def sex(self) -> str | None:
@@ -265,7 +286,7 @@ def load_checkpoint(path: str | os.PathLike, template=None, device="cpu") -> Che
         raise CheckpointError(f"{path}: invalid model description ({exc})") from None
     _load_model_state(path, model, tensors)
     rest = {k: v for k, v in tensors.items() if not k.startswith("model.")}
-    return Checkpoint(model.to(device).eval(), doc, rest)
+    return Checkpoint(model.to(device).eval(), doc, rest, path)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,7 +1,9 @@
 """Evaluation of a trained model on a split (paper section 6.2).
 
-CLI: ``python -m tailorme.learn.evaluate CHECKPOINT --population DIR [--split test] [--json F]
-[--png F]`` prints the metrics as JSON.
+CLI: ``tailorme evaluate CHECKPOINT [--population DIR] [--split test] [--json F] [--png F]``
+prints the metrics as JSON. Without ``--population`` the split is rebuilt from the recipe the
+checkpoint records (:func:`training_population`, cached), so a shipped model evaluates on any
+machine.
 
 :func:`evaluate` reports, on the split's own subjects (X_ii, autoencoder reconstruction):
 
@@ -16,7 +18,13 @@ CLI: ``python -m tailorme.learn.evaluate CHECKPOINT --population DIR [--split te
   only the soft-tissue latents z_soft move by +-2 SD (SD per latent over the encoded split),
   and ``decoupling_skin_mm``, the mean displacement of the decoded skin outside E when only
   z_skel moves by +-2 SD (all latents of the part at once, both signs averaged; measurements
-  unchanged). Small ``decoupling_wrap_mm`` means the tissue latents leave the skeleton alone.
+  unchanged). Small ``decoupling_wrap_mm`` means the tissue latents leave the skeleton alone;
+* ``population``: the split's recipe and hash, whether the hash equals the one recorded at
+  training (``hash_matches``: the same bits; None when the checkpoint records none), and the
+  largest difference of a subject's measurement from the one recorded at training
+  (``max_measurement_diff_mm``, over the ``subjects_compared``; recorded to 1e-4 mm: a split
+  rebuilt in other Anny batches agrees to float noise, below 0.001 mm, though its bits may
+  differ); ``checkpoint``: the checkpoint's file name and tensor checksum (no paths).
 """
 
 from __future__ import annotations
@@ -109,17 +117,31 @@ def reconstruction_errors(model, x: torch.Tensor, m: torch.Tensor, batch: int = 
     return {k: torch.cat(v).numpy() for k, v in out.items()}
 
 
+def training_population(checkpoint, template, splits=("test",), progress=None):
+    """The ``splits`` of the population ``checkpoint`` (a Checkpoint) was trained on, rebuilt
+    from its recipe and cached (:func:`tailorme.population.anny.recipe_population`)."""
+    from ..population.anny import recipe_population
+
+    recipe = checkpoint.provenance.get("population", {}).get("recipe")
+    if not recipe:
+        raise InvalidInputError("the checkpoint records no population recipe (trained on a "
+                                "folder of its own); pass --population DIR")
+    return recipe_population(template, recipe, splits, progress)
+
+
 def evaluate(checkpoint, population, split: str = "test", json_path=None, png_path=None,
              template=None, n_quads: int = 16, seed: int = 0) -> dict:
     """Metrics of ``checkpoint`` (a :class:`~tailorme.learn.checkpoint.Checkpoint` or a path) on
     ``split`` of ``population``; optionally written as JSON and a skin-error heatmap PNG."""
     from .checkpoint import Checkpoint, load_checkpoint
-    from .data import subject_arrays
+    from .data import population_hash, subject_arrays
     from ..core.template import load_template
+    from ..population.subjects import recipe_hash
 
     template = template or load_template()
     if not isinstance(checkpoint, Checkpoint):
         checkpoint = load_checkpoint(checkpoint, template)
+    name = checkpoint.path.name if checkpoint.path is not None else None
     model = checkpoint.model.cpu().eval()
     subs = _subjects(population, split)
     xa, ma = subject_arrays(subs, template)
@@ -131,6 +153,15 @@ def evaluate(checkpoint, population, split: str = "test", json_path=None, png_pa
 
     def sd(v):
         return float(np.std(v, ddof=1)) if len(v) > 1 else 0.0
+
+    trained = checkpoint.provenance.get("population", {})
+    recipe = population.meta.get("recipe")
+    pop_hash = population_hash(subs, template)
+    expect = trained.get("hashes", {}).get(split)
+    known = trained.get("measurements", {}).get(split, {})
+    pairs = [(row, known[s.id]) for s, row in zip(subs, ma) if s.id in known]
+    diff = (1000.0 * max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in pairs)
+            if pairs else None)
 
     res = {
         "sex": checkpoint.sex or population.sex, "split": split, "n_samples": len(subs),
@@ -144,7 +175,11 @@ def evaluate(checkpoint, population, split: str = "test", json_path=None, png_pa
         "bt_offdiag_rms": float(np.mean([v["offdiag_rms"] for v in bt.values()])) if bt else None,
         "bt": bt, "n_quads": n_quads if bt else 0,
         "decoupling_wrap_mm": dec["wrap"], "decoupling_skin_mm": dec["skin"],
-        "checkpoint": checkpoint.provenance.get("command"),
+        "checkpoint": {"file": name, "sha256": checkpoint.meta.get("sha256")},
+        "population": {"recipe": recipe, "recipe_hash": recipe_hash(recipe) if recipe else None,
+                       "hash": pop_hash,
+                       "hash_matches": None if expect is None else expect == pop_hash,
+                       "subjects_compared": len(pairs), "max_measurement_diff_mm": diff},
     }
     if png_path is not None:
         skin_heatmap(png_path, template, vert[N_WRAP:],
@@ -165,41 +200,3 @@ def skin_heatmap(path: str | os.PathLike, template, values_mm: np.ndarray, title
     mesh = MeshStyle(template.mean_skin, template.skin_faces, scalars=values_mm, cmap="viridis",
                      clim=(0.0, max(hi, 1e-6)), label="error [mm]")
     return render_layers(path, [Panel(title, [mesh])], views=("front", "back"))
-
-
-def main(argv=None) -> int:
-    import argparse
-    import sys
-
-    from .checkpoint import load_checkpoint
-    from ..errors import TailorMeError
-    from ..population.subjects import load_folder
-    from ..core.template import load_template
-
-    p = argparse.ArgumentParser(prog="python -m tailorme.learn.evaluate",
-                                description="Metrics of a trained model on a population split")
-    p.add_argument("checkpoint")
-    p.add_argument("--population", help="population folder (default: the one recorded in the "
-                   "checkpoint's provenance)")
-    p.add_argument("--split", default="test", choices=("train", "val", "test"))
-    p.add_argument("--json", dest="json_path")
-    p.add_argument("--png", dest="png_path")
-    p.add_argument("--template")
-    a = p.parse_args(argv)
-    try:
-        template = load_template(a.template)
-        ck = load_checkpoint(a.checkpoint, template)
-        source = a.population or ck.provenance.get("population_source")
-        if not source:
-            raise TailorMeError(f"{a.checkpoint}: no population recorded; pass --population DIR")
-        pop, _ = load_folder(source, template, sex=ck.sex)
-        res = evaluate(ck, pop, a.split, a.json_path, a.png_path, template=template)
-    except TailorMeError as exc:
-        print(f"tailorme: error: {exc}", file=sys.stderr)
-        return 2
-    print(json.dumps(res, indent=1))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

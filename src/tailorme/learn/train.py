@@ -18,12 +18,16 @@ nccl on CUDA), the model is wrapped in ``DistributedDataParallel`` and each rank
 quadruplets (seeded by rank); rank 0 validates and writes files. ``result.json`` records the
 largest parameter difference between ranks (``ddp_max_param_diff``, 0 when in sync).
 
-CLI: ``python -m tailorme.learn.train --population DIR --sex female --epochs E --out DIR``.
+Provenance. Checkpoints record the training population by its recipe (when it was generated,
+:mod:`tailorme.population.anny`) and the hashes of its three splits (:func:`population_record`),
+never by a path, so ``tailorme evaluate`` can rebuild it on another machine.
+
+CLI: ``tailorme train --population DIR --sex female --epochs E --out DIR``; DDP:
+``torchrun --nproc_per_node=2 -m tailorme.app.cli train ...``.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import json
@@ -75,10 +79,22 @@ class TrainConfig:
     quiet: bool = False
 
     def resolved(self) -> "TrainConfig":
+        """The config with the paper's values filled in; every setting checked (one line)."""
         if self.sex not in SEX_DEFAULTS:
             raise InvalidInputError(f"unknown sex {self.sex!r} (use male or female)")
         d = SEX_DEFAULTS[self.sex]
-        return replace(self, **{k: d[k] for k in d if getattr(self, k) is None})
+        out = replace(self, **{k: d[k] for k in d if getattr(self, k) is None})
+        for name, low in (("epochs", 1), ("quads_per_batch", 1), ("steps_per_epoch", 1),
+                          ("max_steps", 1), ("checkpoint_every", 1), ("num_workers", 0),
+                          ("seed", 0), ("log_every", 1)):
+            v = getattr(out, name)
+            if v is not None and v < low:
+                raise InvalidInputError(f"{name} must be at least {low}, got {v}")
+        for name in ("lr", "beta", "lam"):
+            v = getattr(out, name)
+            if not (np.isfinite(v) and v > 0):
+                raise InvalidInputError(f"{name} must be a positive number, got {v}")
+        return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -174,9 +190,35 @@ def _val_arrays(population, template):
 # training
 
 
+def population_record(population, template, source: str | None = None) -> dict:
+    """How a checkpoint names its training population: the recipe (if generated; None for a
+    folder of one's own), per split the sha256 of its ids and geometry
+    (:func:`~tailorme.learn.data.population_hash`: the exact bits), its size and each
+    subject's seven measurements (metres, to 0.1 um: a rebuild compares within a tolerance),
+    and ``source``, a short label (a folder's name, not its path)."""
+    from ..population.subjects import SPLITS, recipe_hash
+    from .data import measure_samples, population_hash
+
+    recipe = population.meta.get("recipe")
+    meas = {}
+    for name in SPLITS:
+        subs = population.split(name)
+        if subs:
+            m = measure_samples(np.stack([s.layers.wrap for s in subs]),
+                                np.stack([s.layers.skin for s in subs]), template)
+            meas[name] = {s.id: [round(float(v), 7) for v in row] for s, row in zip(subs, m)}
+    return {"recipe": recipe, "recipe_hash": recipe_hash(recipe) if recipe else None,
+            "source": source,
+            "hashes": {s: population_hash(population.split(s), template) for s in SPLITS},
+            "counts": {s: len(population.split(s)) for s in SPLITS}, "measurements": meas}
+
+
 def train(config: TrainConfig, population, template, out_dir, *, command=None,
           population_source: str | None = None, progress=None) -> dict:
-    """Train (or resume) a run in ``out_dir``; returns the summary written to result.json."""
+    """Train (or resume) a run in ``out_dir``; returns the summary written to result.json.
+
+    ``command``: recorded in the provenance (default ``sys.argv``); ``population_source``: a
+    short label of the population (e.g. its folder's name)."""
     from torch.utils.data import DataLoader
 
     from . import hierarchy as H
@@ -237,7 +279,8 @@ def train(config: TrainConfig, population, template, out_dir, *, command=None,
     prov = ckpt.provenance(command, seed=cfg.seed, epochs=cfg.epochs, world_size=world,
                            hyperparameters={k: run[k] for k in ("lr", "beta", "lam",
                                                                 "quads_per_batch")},
-                           population_source=population_source,
+                           population=population_record(population, template,
+                                                        population_source),
                            population_hash=ds.gen.pop_hash,
                            n_train=len(population.split("train")),
                            n_val=len(population.split("val")), config=asdict(cfg))
@@ -386,69 +429,3 @@ def search(population, template, out_dir, n_trials: int = 20, *, base: TrainConf
     return {"best_params": best.params, "best_val_mae_mm": best.value,
             "best_out_dir": best.user_attrs.get("out_dir"), "n_trials": len(study.trials),
             "storage": storage}
-
-
-# --------------------------------------------------------------------------------------------
-# command line
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m tailorme.learn.train", description=__doc__.split("\n")[0])
-    p.add_argument("--population", required=True, help="folder of registered pairs "
-                   "(population.json + <id>_skin/_wrap meshes)")
-    p.add_argument("--sex", choices=sorted(SEX_DEFAULTS), required=True)
-    p.add_argument("--out", required=True, help="run folder (resumed if it holds a state)")
-    p.add_argument("--epochs", type=int)
-    p.add_argument("--lr", type=float)
-    p.add_argument("--beta", type=float)
-    p.add_argument("--lam", type=float)
-    p.add_argument("--quads", type=int, default=8, help="quadruplets per batch (Q)")
-    p.add_argument("--steps-per-epoch", type=int)
-    p.add_argument("--max-steps", type=int)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--checkpoint-every", type=int, default=100)
-    p.add_argument("--workers", type=int, default=0)
-    p.add_argument("--cache", help="folder for cached generated samples")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--template", help="template folder (default: $TAILORME_TEMPLATE)")
-    p.add_argument("--normalize-by-batch", action="store_true",
-                   help="divide the cross-correlation by the number of pairs (paper silent)")
-    p.add_argument("--quiet", action="store_true")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    from ..population.subjects import load_folder
-    from ..core.template import load_template
-
-    argv = sys.argv[1:] if argv is None else argv
-    a = build_parser().parse_args(argv)
-    cfg = TrainConfig(sex=a.sex, epochs=a.epochs, lr=a.lr, beta=a.beta, lam=a.lam,
-                      quads_per_batch=a.quads, steps_per_epoch=a.steps_per_epoch,
-                      max_steps=a.max_steps, seed=a.seed, checkpoint_every=a.checkpoint_every,
-                      num_workers=a.workers, cache_dir=a.cache, device=a.device, quiet=a.quiet,
-                      normalize_by_batch=a.normalize_by_batch)
-    try:
-        template = load_template(a.template)
-        pop, report = load_folder(a.population, template, sex=a.sex)
-        for name, why in report.rejected.items():
-            print(f"skipped {name}: {why}", file=sys.stderr)
-        res = train(cfg, pop, template, a.out, population_source=str(Path(a.population).resolve()),
-                    command=[sys.executable, "-m", "tailorme.learn.train", *argv])
-    except TailorMeError as exc:
-        print(f"tailorme: error: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-            import torch.distributed as dist
-
-            if dist.is_initialized():
-                dist.destroy_process_group()
-    if int(os.environ.get("RANK", "0")) == 0 and not a.quiet:
-        print(json.dumps({k: res[k] for k in ("out_dir", "finished", "step",
-                                               "best_val_mae_mm", "ddp_max_param_diff")}))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

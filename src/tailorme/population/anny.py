@@ -68,9 +68,25 @@ HEIGHT_SHIFT = {"male": -0.05, "female": 0.015}
 HEIGHT_SPREAD = 0.8
 
 
+#: Names the generation algorithm in recipes; bump it when a change alters the bodies made.
+RECIPE = "anny-population/1"
+
+
+def anny_version() -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("anny")
+    except PackageNotFoundError:
+        return None
+
+
 @dataclass(frozen=True)
 class PopulationConfig:
-    """How to draw a population: ``n`` adults of ``sex``, deterministic for ``seed``."""
+    """How to draw a population: ``n`` adults of ``sex``, deterministic for ``seed``.
+
+    Subjects are made in blocks of ``batch`` consecutive indices (the blocks fix which bodies
+    share an Anny batch, so a resumed build repeats the uninterrupted one bit for bit)."""
 
     sex: str = "female"
     n: int = 200
@@ -78,6 +94,41 @@ class PopulationConfig:
     age_years: tuple[float, float] = (18.0, 65.0)
     local_change_scale: float = 1.0
     batch: int = 32
+
+    def recipe(self, template: Template) -> dict:
+        """What makes this population anywhere: the generator version (:data:`RECIPE`), the
+        settings, the Anny version and the template hash (JSON-ready)."""
+        return {"recipe": RECIPE, "sex": str(self.sex), "n": int(self.n),
+                "seed": int(self.seed), "age_years": [float(a) for a in self.age_years],
+                "local_change_scale": float(self.local_change_scale),
+                "batch": int(self.batch), "anny_version": anny_version(),
+                "template_hash": template.hash}
+
+    @classmethod
+    def from_recipe(cls, recipe: dict, template: Template) -> "PopulationConfig":
+        """The config of ``recipe``; refuses a recipe of another generator or template (the
+        Anny version may differ: the population is then rebuilt with the installed one)."""
+        from ..errors import InvalidInputError
+
+        if not isinstance(recipe, dict) or recipe.get("recipe") != RECIPE:
+            got = recipe.get("recipe") if isinstance(recipe, dict) else recipe
+            raise InvalidInputError(f"population recipe {got!r} cannot be rebuilt by this "
+                                    f"version (it makes {RECIPE!r})")
+        if recipe.get("template_hash") != template.hash:
+            raise InvalidInputError(f"population recipe made for template "
+                                    f"{str(recipe.get('template_hash'))[:12]}, the loaded "
+                                    f"template is {template.hash[:12]}")
+        try:
+            return cls(sex=str(recipe["sex"]), n=int(recipe["n"]), seed=int(recipe["seed"]),
+                       age_years=tuple(float(a) for a in recipe["age_years"]),
+                       local_change_scale=float(recipe["local_change_scale"]),
+                       batch=int(recipe["batch"]))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InvalidInputError(f"population recipe is incomplete ({exc})") from None
+
+    def ids(self) -> list[str]:
+        """Subject ids, ``f0000``, ``f0001``, ... (``m`` for male)."""
+        return [f"{self.sex[0]}{k:04d}" for k in range(self.n)]
 
 
 def anny_local_changes(changes: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -331,35 +382,43 @@ def rig_lengths(bone_heads: np.ndarray, labels: list[str]) -> dict[str, np.ndarr
     return {"rig_arm_length": 0.5 * (arm[0] + arm[1]), "rig_leg_length": 0.5 * (leg[0] + leg[1])}
 
 
-def build_population(template: Template, config: PopulationConfig, progress=None):
-    """Draw and generate a whole population (deterministic for ``config.seed``).
+def generate(template: Template, config: PopulationConfig, indices=None, progress=None):
+    """Make subjects ``indices`` (default: all ``config.n``) of the population; yields one
+    ``(subjects, measurements, notes)`` per block of ``config.batch`` consecutive indices.
 
-    ``progress(done, total)`` is called after each batch. Every pair is checked by both
+    ``progress(done, total)`` is called after each block. Every pair is checked by both
     collision tests (triangle intersections, wrap vertices outside the skin by winding
     number); a pair that fails (rare: the inner envelope is a heuristic bound) has its wrap
-    resolved against its own skin (``meta["wraps_corrected"]``), and where that cannot reach
-    (a deep skin crease) the skin is moved out over the wrap, a few mm at most
-    (``meta["skins_corrected"]``). Returns a
-    :class:`tailorme.population.subjects.Population` whose subjects carry their parameters and the
-    rig lengths of their skeleton.
+    resolved against its own skin (``notes[id]["wrap_corrected"]``), and where that cannot
+    reach (a deep skin crease) the skin is moved out over the wrap, a few mm at most
+    (``"skin_corrected"``); ``"intersecting"`` marks a pair still crossing after that.
+    Subjects carry their parameters and the rig lengths of their skeleton.
     """
     from ..core.collision import count_intersections, wrap_outside_skin
     from ..core.measure import measure_batch
-    from .subjects import Population, Subject, assign_splits
+    from .subjects import Subject, assign_splits
 
+    n = config.n
+    todo = sorted({int(k) for k in (range(n) if indices is None else indices)})
+    if todo and not 0 <= todo[0] <= todo[-1] < n:
+        raise ValueError(f"subject indices outside 0..{n - 1}")
+    if not todo:
+        return
+    blocks: dict[int, list[int]] = {}
+    for k in todo:
+        blocks.setdefault(k // config.batch, []).append(k)
     gen = AnnyPopulation(template, config.sex)
     params = sample_parameters(config)
-    n = config.n
-    ids = [f"{config.sex[0]}{k:04d}" for k in range(n)]
+    ids = config.ids()
     splits = assign_splits(ids, config.seed)
-    subjects, values, corrected, skin_corrected, final_bad = [], {}, [], [], 0
-    for start in range(0, n, config.batch):
-        sl = slice(start, min(n, start + config.batch))
-        sk, so = take(params["skeletal"], sl), take(params["soft"], sl)
+    done = 0
+    for block in blocks.values():
+        sk, so = take(params["skeletal"], block), take(params["soft"], block)
         skins, joints = gen.skins(sk, so, return_joints=True)
         wraps, _ = gen.wraps(sk)
+        notes = {}
         for k in range(len(wraps)):
-            sid = ids[sl.start + k]
+            note = {"wrap_corrected": False, "skin_corrected": False}
             for attempt in range(4):
                 if not (count_intersections(skins[k], wraps[k], template)
                         or len(wrap_outside_skin(skins[k], wraps[k], template))):
@@ -368,22 +427,87 @@ def build_population(template: Template, config: PopulationConfig, progress=None
                     inner = skins[k] - gen.skin_clearance[:, None] * vertex_normals(
                         skins[k], template.skin_faces)
                     wraps[k], _ = gen.final_resolver.resolve_wrap(inner, wraps[k])
-                    corrected.append(sid)
+                    note["wrap_corrected"] = True
                 else:  # deep creases (armpits of heavy bodies): move the skin out instead
                     skins[k], _ = gen.skin_resolver.resolve_skin(skins[k], wraps[k])
-                    skin_corrected.append(sid)
-            final_bad += bool(count_intersections(skins[k], wraps[k], template))
+                    note["skin_corrected"] = True
+            note["intersecting"] = bool(count_intersections(skins[k], wraps[k], template))
+            notes[ids[block[k]]] = note
         rig = rig_lengths(joints, gen.bone_labels)
         meas = measure_batch(wraps, skins, template)
-        for k, i in enumerate(range(sl.start, sl.stop)):
+        subjects, values = [], {}
+        for k, i in enumerate(block):
             p = {"skeletal": {name: float(v[k]) for name, v in sk.items()},
                  "soft": {name: float(v[k]) for name, v in so.items()},
                  "rig": {name: float(v[k]) for name, v in rig.items()}}
             subjects.append(Subject(ids[i], config.sex, Layers(wraps[k], skins[k]), p,
                                     splits[ids[i]]))
             values[ids[i]] = {name: float(v[k]) for name, v in meas.items()}
+        done += len(block)
+        yield subjects, values, notes
         if progress is not None:
-            progress(sl.stop, n)
-    meta = {"source": "anny", "config": {**config.__dict__}, "wraps_corrected": corrected,
-            "skins_corrected": sorted(set(skin_corrected)), "pairs_intersecting": final_bad}
-    return Population(config.sex, tuple(subjects), values, meta)
+            progress(done, len(todo))
+
+
+def population_meta(config: PopulationConfig, template: Template, notes: dict) -> dict:
+    """The ``meta`` of a whole population from the subjects' ``notes`` (see :func:`generate`)."""
+    pick = sorted(notes)
+    return {"source": "anny", "config": {**config.__dict__}, "recipe": config.recipe(template),
+            "wraps_corrected": [i for i in pick if notes[i].get("wrap_corrected")],
+            "skins_corrected": [i for i in pick if notes[i].get("skin_corrected")],
+            "pairs_intersecting": sum(bool(notes[i].get("intersecting")) for i in pick)}
+
+
+def build_population(template: Template, config: PopulationConfig, progress=None):
+    """Draw and generate a whole population in memory (deterministic for ``config.seed``):
+    a :class:`tailorme.population.subjects.Population` (see :func:`generate`)."""
+    from .subjects import Population
+
+    subjects, values, notes = [], {}, {}
+    for subs, vals, nts in generate(template, config, None, progress):
+        subjects += subs
+        values.update(vals)
+        notes.update(nts)
+    return Population(config.sex, tuple(subjects), values,
+                      population_meta(config, template, notes))
+
+
+def build_folder(template: Template, config: PopulationConfig, out, fmt: str = "ply",
+                 indices=None, progress=None):
+    """Build (or resume) the population in folder ``out``, block by block, crash-safe
+    (:class:`~tailorme.population.subjects.PopulationFolder`); only ``indices`` if given
+    (the folder stays unfinished until every subject is in). Returns the folder."""
+    from .subjects import PopulationFolder
+
+    folder = PopulationFolder.open(out, config.recipe(template), template, fmt)
+    ids = config.ids()
+    want = range(config.n) if indices is None else indices
+    todo = [k for k in want if ids[k] not in folder.done]
+    for subs, vals, notes in generate(template, config, todo, progress):
+        folder.add(subs, vals, notes)
+    if len(folder.done) == config.n and not folder.complete:
+        notes = {r["id"]: r for r in folder.doc["subjects"]}
+        folder.finish(population_meta(config, template, notes))
+    return folder
+
+
+def recipe_population(template: Template, recipe: dict, splits=("train", "val", "test"),
+                      progress=None):
+    """The subjects of ``splits`` of the population ``recipe`` describes, rebuilt on first use
+    and cached in ``$TAILORME_CACHE/population-<hash of the recipe>/`` (only the subjects asked
+    for: a subject depends on (seed, index) alone). Returns a Population of those subjects."""
+    from ..cache import cache_dir
+    from .subjects import SPLITS, assign_splits, recipe_hash
+
+    bad = [s for s in splits if s not in SPLITS]
+    if bad:
+        from ..errors import InvalidInputError
+
+        raise InvalidInputError(f"unknown split {bad[0]!r} (use {', '.join(SPLITS)})")
+    config = PopulationConfig.from_recipe(recipe, template)
+    ids = config.ids()
+    split_of = assign_splits(ids, config.seed)
+    idx = [k for k, sid in enumerate(ids) if split_of[sid] in splits]
+    out = cache_dir() / f"population-{recipe_hash(config.recipe(template))}"
+    folder = build_folder(template, config, out, "ply", idx, progress)
+    return folder.load([ids[k] for k in idx])

@@ -9,6 +9,15 @@ Splits (paper 6.1). The model trains on the Cartesian product of skeletons x sof
 split of a subjects has a^2 samples. The paper's 8:1:1 ratio of *samples* means subject counts
 a : b : c = sqrt(8) : 1 : 1 (776 male subjects -> 456 / 160 / 160). Splits are by subject, so
 no subject's skeleton or tissue crosses splits.
+
+Folders. A population folder holds ``<id>_skin.<fmt>`` and ``<id>_wrap.<fmt>`` per subject and
+the manifest ``population.json`` (:data:`FOLDER_FORMAT`). A generated population also records
+its *recipe* (what made it: generator version, sex, n, seed, template; see
+:mod:`tailorme.population.anny`), so it can be rebuilt anywhere. :class:`PopulationFolder` builds
+a folder subject batch by subject batch: every file is written atomically, meshes before the
+manifest that lists them, and the manifest says ``"complete": false`` until the last subject is
+in, so a build killed at any moment resumes where it stopped and an unfinished folder never
+loads as a population (:func:`load_folder` refuses it with one line).
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ from typing import Iterable
 
 import numpy as np
 
+from ..cache import input_key
 from ..errors import InvalidInputError, TailorMeError
 from ..core.io import MESH_SUFFIXES, write_mesh, write_text_atomic
 from ..core.layers import Layers
@@ -29,6 +39,9 @@ from ..core.template import Template
 
 SPLITS = ("train", "val", "test")
 SEXES = ("male", "female")
+#: The manifest of a population folder and its format name.
+MANIFEST = "population.json"
+FOLDER_FORMAT = "tailorme-population/1"
 
 
 @dataclass(frozen=True, eq=False)
@@ -93,22 +106,165 @@ class Population:
 
     # persistence -----------------------------------------------------------------------
     def save(self, out_dir: str | os.PathLike, template: Template, fmt: str = "ply") -> Path:
-        """Write ``<id>_skin.<fmt>``, ``<id>_wrap.<fmt>`` per subject and population.json."""
+        """Write ``<id>_skin.<fmt>``, ``<id>_wrap.<fmt>`` per subject, then population.json."""
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         for s in self.subjects:
-            write_mesh(out / f"{s.id}_skin.{fmt}", s.layers.skin, template.skin_faces)
-            write_mesh(out / f"{s.id}_wrap.{fmt}", s.layers.wrap, template.wrap_faces)
-        doc = {
-            "sex": self.sex,
-            "template_hash": template.hash,
-            "meta": self.meta,
-            "subjects": [{"id": s.id, "split": s.split, "params": s.params,
-                          "measurements": self.measurements.get(s.id, {})}
-                         for s in self.subjects],
-        }
-        write_text_atomic(out / "population.json", json.dumps(doc, indent=1))
+            _write_pair(out, s, template, fmt)
+        doc = {"format": FOLDER_FORMAT, "complete": True, "n": len(self), "sex": self.sex,
+               "template_hash": template.hash, "mesh_format": fmt, "meta": self.meta,
+               "subjects": [_record(s, self.measurements.get(s.id, {})) for s in self.subjects]}
+        if "recipe" in self.meta:
+            doc.update(recipe=self.meta["recipe"], recipe_hash=recipe_hash(self.meta["recipe"]))
+        write_text_atomic(out / MANIFEST, json.dumps(doc, indent=1))
         return out
+
+
+def _write_pair(folder: Path, s: Subject, template: Template, fmt: str) -> None:
+    write_mesh(folder / f"{s.id}_skin.{fmt}", s.layers.skin, template.skin_faces)
+    write_mesh(folder / f"{s.id}_wrap.{fmt}", s.layers.wrap, template.wrap_faces)
+
+
+def _record(s: Subject, measurements: dict, **notes) -> dict:
+    return {"id": s.id, "split": s.split, "params": s.params, "measurements": measurements,
+            **notes}
+
+
+# --------------------------------------------------------------------------------------------
+# recipes and crash-safe folder builds
+
+
+def recipe_hash(recipe: dict) -> str:
+    """20 hex digits naming ``recipe`` (its canonical JSON): the key of its cache folder."""
+    return input_key(json.dumps(recipe, sort_keys=True))
+
+
+def recipe_text(recipe: dict | None) -> str:
+    """A recipe in a few words, for messages: ``anny-population/1 female n=200 seed=0``."""
+    if not recipe:
+        return "a population without a recipe"
+    return (f"{recipe.get('recipe')} {recipe.get('sex')} n={recipe.get('n')} "
+            f"seed={recipe.get('seed')}")
+
+
+def _recipe_change(old: dict | None, new: dict) -> str:
+    if not isinstance(old, dict):
+        return "holds a population without a recipe"
+    diff = [f"{k} {old.get(k)} -> {new.get(k)}" for k in sorted(set(old) | set(new))
+            if old.get(k) != new.get(k)]
+    return f"holds {recipe_text(old)}, another recipe ({', '.join(diff)})"
+
+
+def _leftovers(folder: Path) -> list[Path]:
+    """Temporary files of atomic writes cut short by a kill (``.<name>.<random>.tmp``)."""
+    return [p for p in folder.iterdir() if p.name.startswith(".") and p.name.endswith(".tmp")]
+
+
+def _read_manifest(folder: Path) -> dict | None:
+    path = folder / MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise InvalidInputError(f"{path}: not a population manifest")
+    return doc
+
+
+class PopulationFolder:
+    """A population folder built batch by batch (the CLI's ``population build`` and the cache
+    of rebuilt training populations); see the module docstring for the crash-safety rules."""
+
+    def __init__(self, folder: Path, doc: dict, template: Template):
+        self.folder, self.doc, self.template = folder, doc, template
+
+    @classmethod
+    def open(cls, folder: str | os.PathLike, recipe: dict, template: Template,
+             fmt: str = "ply") -> "PopulationFolder":
+        """Start a build of ``recipe`` in ``folder`` (missing or empty) or resume the one there.
+
+        A folder holding anything else (other files, a population of another recipe, another
+        mesh format) is refused with one line before anything is written."""
+        folder = Path(folder)
+        if folder.exists() and not folder.is_dir():
+            raise InvalidInputError(f"{folder}: exists and is not a folder")
+        doc = _read_manifest(folder) if folder.is_dir() else None
+        key = recipe_hash(recipe)
+        if doc is None:
+            if folder.is_dir() and set(folder.iterdir()) - set(_leftovers(folder)):
+                raise InvalidInputError(f"{folder}: not empty and not a population; use a new "
+                                        "or empty folder")
+            doc = {"format": FOLDER_FORMAT, "complete": False, "n": int(recipe["n"]),
+                   "sex": recipe["sex"], "template_hash": template.hash, "mesh_format": fmt,
+                   "recipe": recipe, "recipe_hash": key, "meta": {}, "subjects": []}
+        elif doc.get("recipe_hash") != key:
+            raise InvalidInputError(f"{folder}: {_recipe_change(doc.get('recipe'), recipe)}; "
+                                    "use a new or empty folder")
+        elif doc.get("mesh_format") != fmt:
+            raise InvalidInputError(f"{folder}: was built with --format "
+                                    f"{doc.get('mesh_format')}, not {fmt}")
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            for p in _leftovers(folder):
+                p.unlink(missing_ok=True)
+            out = cls(folder, doc, template)
+            out._write()
+        except OSError as exc:
+            raise InvalidInputError(f"{folder}: cannot write ({exc.strerror or exc})") from None
+        return out
+
+    @property
+    def done(self) -> set[str]:
+        """Ids of the subjects in the folder (their files are written)."""
+        return {r["id"] for r in self.doc["subjects"]}
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.doc.get("complete"))
+
+    def _write(self) -> None:
+        write_text_atomic(self.folder / MANIFEST, json.dumps(self.doc, indent=1))
+
+    def add(self, subjects: list[Subject], measurements: dict, notes: dict | None = None) -> None:
+        """Write the subjects' meshes, then list them in the manifest (``notes[id]``: extra
+        per-subject fields, e.g. which layer was corrected)."""
+        fmt = self.doc["mesh_format"]
+        for s in subjects:
+            _write_pair(self.folder, s, self.template, fmt)
+        recs = {r["id"]: r for r in self.doc["subjects"]}
+        for s in subjects:
+            recs[s.id] = _record(s, measurements.get(s.id, {}), **(notes or {}).get(s.id, {}))
+        self.doc["subjects"] = [recs[k] for k in sorted(recs)]
+        self._write()
+
+    def finish(self, meta: dict) -> None:
+        """Mark the folder complete (every subject of the recipe is in) with ``meta``."""
+        if len(self.done) != self.doc["n"]:
+            raise TailorMeError(f"{self.folder}: {len(self.done)} of {self.doc['n']} subjects "
+                                "built, cannot finish")
+        self.doc.update(complete=True, meta=dict(meta, recipe=self.doc["recipe"]))
+        self._write()
+
+    def load(self, ids: Iterable[str] | None = None) -> Population:
+        """The listed subjects ``ids`` (default: all) read back from their (checked) files."""
+        recs = {r["id"]: r for r in self.doc["subjects"]}
+        ids = sorted(recs) if ids is None else list(ids)
+        missing = [i for i in ids if i not in recs]
+        if missing:
+            raise TailorMeError(f"{self.folder}: subjects {', '.join(missing[:5])} not built")
+        subjects, meas = [], {}
+        for sid in ids:
+            layers, why = _load_pair(self.folder, sid, self.template)
+            if layers is None:
+                raise TailorMeError(f"{self.folder}: {why}; delete the folder to rebuild it")
+            r = recs[sid]
+            subjects.append(Subject(sid, self.doc["sex"], layers, dict(r.get("params", {})),
+                                    r["split"]))
+            meas[sid] = r.get("measurements", {})
+        meta = dict(self.doc.get("meta", {}), recipe=self.doc["recipe"])
+        return Population(self.doc["sex"], tuple(subjects), meas, meta)
 
 
 @dataclass(frozen=True)
@@ -127,50 +283,61 @@ def _find(folder: Path, sid: str, kind: str) -> Path | None:
     return None
 
 
+def _load_pair(folder: Path, sid: str, template: Template) -> tuple[Layers | None, dict]:
+    """Subject ``sid``'s checked layers, or None and ``{file name: reason}``."""
+    from .transfer import check_pair
+
+    skin_path, wrap_path = _find(folder, sid, "skin"), _find(folder, sid, "wrap")
+    if skin_path is None:
+        return None, {f"{sid}_skin": "file missing"}
+    if wrap_path is None:
+        return None, {skin_path.name: "no matching _wrap file"}
+    try:
+        skin = load_skin(skin_path, template)
+    except TailorMeError as exc:
+        return None, {skin_path.name: str(exc)}
+    try:
+        ly = Layers(load_wrap(wrap_path, template), skin)
+        check_pair(template, ly, wrap_path.name)
+    except TailorMeError as exc:
+        return None, {wrap_path.name: str(exc)}
+    return ly, {}
+
+
 def load_folder(folder: str | os.PathLike, template: Template, sex: str | None = None,
                 seed: int = 0) -> tuple[Population, FolderReport]:
     """Load registered pairs ``<id>_skin.{off,obj,ply}`` + ``<id>_wrap.{...}`` (cut or full wrap).
 
     Every file is validated (vertex count, triangulation, NaNs, units, wrap inside skin); bad
     ones are reported by name in the :class:`FolderReport` and skipped, the others load. A
-    ``population.json`` beside them (as written by :meth:`Population.save`) supplies sex,
-    splits, parameters; otherwise ``sex`` must be given and splits are drawn with ``seed``.
+    ``population.json`` beside them (as written by :meth:`Population.save` or
+    :class:`PopulationFolder`) supplies sex, splits, parameters and the subject list (an
+    unfinished build is refused); otherwise ``sex`` must be given and splits are drawn with
+    ``seed``.
     """
-    from .transfer import check_pair
-
     folder = Path(folder)
     if not folder.is_dir():
         raise InvalidInputError(f"population folder {folder} not found")
-    doc = {}
-    if (folder / "population.json").is_file():
-        try:
-            doc = json.loads((folder / "population.json").read_text())
-        except json.JSONDecodeError as exc:
-            raise InvalidInputError(f"{folder / 'population.json'}: not valid JSON ({exc})") from None
+    doc = _read_manifest(folder) or {}
+    if doc.get("complete") is False:
+        raise InvalidInputError(
+            f"{folder}: unfinished population build ({len(doc.get('subjects', []))} of "
+            f"{doc.get('n')} subjects); rerun the same `tailorme population build` to finish it")
     sex = sex or doc.get("sex")
     if sex not in SEXES:
         raise InvalidInputError(f"{folder}: sex unknown (pass --sex male|female)")
+    # the pairs found, and those the manifest lists (reported if their files are missing)
     ids = sorted({p.name.rsplit("_skin", 1)[0] for p in folder.iterdir()
-                  if p.suffix.lower() in MESH_SUFFIXES and p.stem.endswith("_skin")})
+                  if p.suffix.lower() in MESH_SUFFIXES and p.stem.endswith("_skin")}
+                 | {r["id"] for r in doc.get("subjects", []) if "id" in r})
     rejected: dict[str, str] = {}
     layers: dict[str, Layers] = {}
     for sid in ids:
-        skin_path, wrap_path = _find(folder, sid, "skin"), _find(folder, sid, "wrap")
-        if wrap_path is None:
-            rejected[skin_path.name] = "no matching _wrap file"
-            continue
-        try:
-            skin = load_skin(skin_path, template)
-        except TailorMeError as exc:
-            rejected[skin_path.name] = str(exc)
-            continue
-        try:
-            ly = Layers(load_wrap(wrap_path, template), skin)
-            check_pair(template, ly, wrap_path.name)
-        except TailorMeError as exc:
-            rejected[wrap_path.name] = str(exc)
-            continue
-        layers[sid] = ly
+        ly, why = _load_pair(folder, sid, template)
+        if ly is None:
+            rejected.update(why)
+        else:
+            layers[sid] = ly
     info = {s["id"]: s for s in doc.get("subjects", [])}
     good = list(layers)
     splits = assign_splits(good, seed)
@@ -180,7 +347,10 @@ def load_folder(folder: str | os.PathLike, template: Template, sex: str | None =
         for sid in good)
     meas = {sid: info[sid]["measurements"] for sid in good
             if sid in info and info[sid].get("measurements")}
-    pop = Population(sex, subjects, meas, dict(doc.get("meta", {})))
+    meta = dict(doc.get("meta", {}))
+    if "recipe" in doc:
+        meta["recipe"] = doc["recipe"]
+    pop = Population(sex, subjects, meas, meta)
     return pop, FolderReport(tuple(good), rejected)
 
 
