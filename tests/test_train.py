@@ -246,3 +246,47 @@ def test_train_cli_killed_by_sigkill_resumes_to_the_same_weights(pop, template, 
             torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
     rows = [list(csv.DictReader(open(d / "metrics.csv"))) for d in (tmp_path / "full", out)]
     assert [(r["kind"], r["step"]) for r in rows[0]] == [(r["kind"], r["step"]) for r in rows[1]]
+
+
+def test_ship_cli(pop, template, tmp_path):
+    """``tailorme ship``: the checkpoint plus the latent Gaussian of its training subjects and
+    the embedded evaluation; provenance (population record) carried over; a bad --eval-json
+    is one line before any work."""
+    from tailorme.learn import hierarchy as H
+    from tailorme.learn.network import TailorMeNet
+    from tailorme.learn.train import population_record
+
+    pop.save(tmp_path / "pop", template)
+    torch.manual_seed(0)
+    net = TailorMeNet(H.hierarchy(template))
+    x = pop.samples()
+    net.set_statistics(x.mean(0), x.std(0) + 1e-3, np.full(7, 0.5), np.full(7, 0.1))
+    ck = tmp_path / "best.safetensors"
+    C.save_checkpoint(ck, net, template, sex="female",
+                      provenance=C.provenance(population=population_record(pop, template)))
+    (tmp_path / "eval.json").write_text(json.dumps({"mae_mm": 1.5}))
+    (tmp_path / "bad.json").write_text("{not json")
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "tailorme.app.cli", "ship", str(ck),
+                               *map(str, args)], capture_output=True, text=True, timeout=600)
+
+    bad = run("--out", tmp_path / "x.safetensors", "--eval-json", tmp_path / "bad.json",
+              "--population", tmp_path / "pop")
+    lines = [ln for ln in bad.stderr.splitlines() if ln.strip()]
+    assert bad.returncode == 2 and len(lines) == 1 and "not valid JSON" in lines[0], bad.stderr
+    assert not (tmp_path / "x.safetensors").exists()
+    out = tmp_path / "female.safetensors"
+    res = run("--out", out, "--eval-json", tmp_path / "eval.json", "--population",
+              tmp_path / "pop", "--pairs", "8")
+    assert res.returncode == 0, res.stderr[-3000:]
+    shipped = C.load_checkpoint(out, template)
+    mean, cov = shipped.tensors["latent.mean"], shipped.tensors["latent.cov"]
+    assert mean.shape == (103,) and cov.shape == (103, 103) and torch.isfinite(cov).all()
+    assert torch.allclose(cov, cov.T) and (torch.diagonal(cov) >= 0).all()
+    assert shipped.meta["extra"]["evaluation"] == {"mae_mm": 1.5}
+    assert shipped.meta["extra"]["latent_statistics_samples"] == 8 + 4  # pairs + train subjects
+    assert shipped.provenance["population"]["hashes"] == \
+        population_record(pop, template)["hashes"]
+    for k, v in net.state_dict().items():
+        assert torch.equal(shipped.model.state_dict()[k], v), k

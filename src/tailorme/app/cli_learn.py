@@ -245,13 +245,17 @@ def ship_cmd(
                                                  help="evaluation JSON to embed"),
         population: Optional[Path] = typer.Option(
             None, "--population", help="training population folder (default: rebuilt from "
-            "the checkpoint's recipe)")):
+            "the checkpoint's recipe)"),
+        pairs: int = typer.Option(512, "--pairs", help="Cartesian-product samples for the "
+                                  "latent Gaussian (besides the training subjects)")):
     """Add the latent Gaussian of the training subjects to a checkpoint: a shipped model."""
     from ..core.template import load_template
     from ..learn.checkpoint import load_checkpoint
     from ..shape.model import ship
 
     _check_output_file(out, "--out")
+    if not 1 <= pairs <= 100_000:
+        raise InvalidInputError(f"--pairs must be between 1 and 100000, got {pairs}")
     evaluation = None
     if eval_json is not None:
         try:
@@ -263,7 +267,7 @@ def ship_cmd(
     template = load_template()
     ck = load_checkpoint(checkpoint, template)
     pop = _population_for(ck, population, template, ("train",), "training")
-    typer.echo(ship(checkpoint, pop, out, template, evaluation))
+    typer.echo(ship(checkpoint, pop, out, template, evaluation, n_pairs=pairs))
 
 
 def register(app: typer.Typer) -> None:
