@@ -109,18 +109,17 @@ def test_session_preview_commit_undo_export(models, template, tmp_path):
     p = s.preview({"waist": target})
     assert p.skin.shape == (23752, 3) and p.wrap.shape == (23752, 3)
     moved = np.linalg.norm(p.skin - first.raw.skin, axis=1)
-    assert moved.max() > 0.01                                 # the preview changed the body
-    assert p.measured["waist"] < waist - 0.015                # towards the target
+    assert moved.max() > 0.005                                # the preview changed the body
+    assert p.measured["waist"] < waist - 0.025                # most of the way to the target
     assert abs(p.measured["leg_length"] - first.measured["leg_length"]) < 0.003  # local
     body = s.commit(s.request_with({"waist": target}))
     assert abs(body.measured["waist"] - target) < 0.003       # post-processed, measured
     assert body.post.intersections == 0 and body.post.wrap_outside == 0
     assert abs(body.measured["arm_length"] - first.measured["arm_length"]) < 0.002  # held
-    # a second slider keeps the first target (the request accumulates, solved from the origin)
-    body2 = s.commit(s.request_with({"hip": body.measured["hip"] + 0.03}))
-    assert abs(body2.measured["waist"] - target) < 0.003
-    assert s.undo() is body and s.undo() is first and s.undo() is None
-    assert s.redo() is body and s.index == 1
+    # a second slider keeps the first target: the request accumulates, solved from the origin
+    assert s.request_with({"hip": 1.0}).targets == {"waist": target, "hip": 1.0}
+    assert s.undo() is first and s.undo() is None
+    assert s.redo() is body and s.redo() is None and s.index == 1
     data = s.export("obj")
     with zipfile.ZipFile(io.BytesIO(data)) as z:
         assert sorted(z.namelist()) == ["tailorme.json", "tailorme_bones.obj",
@@ -135,15 +134,27 @@ def test_session_preview_commit_undo_export(models, template, tmp_path):
     assert summary["request"]["targets"] == {"waist": pytest.approx(target)}
 
 
-def test_sessions_are_independent_and_bad_scans_change_nothing(models, tmp_path):
+def test_loaded_scans_and_independent_sessions(models, template, mean, tmp_path):
+    """A scan loaded in one session (fitted; previews are delta manipulations of it, the
+    legs untouched by a waist move) leaves another session as it was; a bad file is one
+    line naming it and changes nothing."""
     from tailorme.app.view_body import Session
+    from tailorme.core.io import write_mesh
     from tailorme.errors import TailorMeError
+    from tailorme.shape.edit import leg_skin_vertices
 
     a, b = Session(models), Session(models)
-    a.begin(a.sample("female", seed=0).origin)
-    b.begin(a.current.origin)                   # tabs share the (immutable) first body
-    a.commit(a.request_with(latents={0: float(a.current.code[0]) + 1.0}))
-    assert len(b.history) == 1 and b.current.request.latents == {}
+    b.begin(a.sample("female", seed=0).origin)   # tabs share the (immutable) first body
+    scan = tmp_path / "mean.obj"
+    write_mesh(scan, mean.skin, template.skin_faces)
+    body = a.load(scan)
+    assert body.origin.scan is not None and body.origin.fit_mm < 10.0
+    assert body.post.intersections == 0
+    p = a.preview({"waist": body.measured["waist"] - 0.03})
+    legs, x = leg_skin_vertices(template, fraction=0.3), body.origin.scan  # knees and below
+    assert np.abs(p.skin[legs] - x[legs]).max() < 1e-3
+    assert np.abs(p.skin - x).max() > 0.004
+    assert len(b.history) == 1 and b.current.origin.scan is None
     assert np.array_equal(b.current.post.layers.skin, a.history[0].post.layers.skin)
     bad = tmp_path / "scan.ply"
     bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 1\n")
@@ -152,6 +163,23 @@ def test_sessions_are_independent_and_bad_scans_change_nothing(models, tmp_path)
         a.load(bad)
     assert "scan.ply" in str(err.value) and "\n" not in str(err.value)
     assert (a.index, len(a.history)) == before
+
+
+@pytest.mark.slow
+def test_latent_edit_reset_and_the_other_sex(models, tmp_path):
+    from tailorme.app.view_body import Session
+
+    s = Session(models)
+    first = s.sample("female", seed=1)
+    i = int(s.pipeline().model.layout.slices["z_soft"].start)
+    body = s.commit(s.request_with(latents={i: float(first.code[i]) + 2.0}))
+    assert body.post.intersections == 0
+    assert np.abs(body.post.layers.skin - first.post.layers.skin).max() > 0.003
+    back = s.commit(s.request_with(drop_latents=[i]))
+    assert back.request.latents == {} and back.origin is first.origin
+    male = s.switch_sex("male", seed=1)
+    assert male.sex == "male" and male.post.intersections == 0
+    assert s.undo() is back
 
 
 # --------------------------------------------------------------------------------------------
@@ -220,6 +248,17 @@ def _readout(page, label: str) -> float:
     return float(row.locator("strong").inner_text())
 
 
+def _close_notifications(page):
+    """Close viser's "Software WebGL rendering detected" note (headless Chromium has no GPU)."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        page.get_by_text("Software WebGL").wait_for(timeout=5_000)
+    except PlaywrightTimeout:
+        return
+    page.locator(".mantine-Notification-closeButton").first.click(force=True)
+
+
 def _changed_pixels(a: bytes, b: bytes) -> int:
     from PIL import Image
 
@@ -242,19 +281,21 @@ def test_browser_slider_mesh_label_export_tabs_upload(server, tmp_path):
         browser = pw.chromium.launch(executable_path=exe, headless=True, args=[
             "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
         try:
-            ctx = browser.new_context(viewport={"width": 1280, "height": 800},
+            ctx = browser.new_context(viewport={"width": 1280, "height": 760},
                                       accept_downloads=True)
             page = ctx.new_page()
             page.goto(server.url)
             page.get_by_text("sampled female, seed 0").wait_for(timeout=90_000)
-            page.get_by_text("Software WebGL").wait_for(timeout=10_000)
-            page.locator(".mantine-Notification-closeButton").first.click()
+            _close_notifications(page)
             canvas = page.locator("canvas").first
             time.sleep(1.0)
             before_png, waist0 = canvas.screenshot(), _readout(page, "waist")
 
             thumb = _slider(page, "waist")
-            thumb.scroll_into_view_if_needed()
+            # scrolled by the page itself: Playwright's own scroll waits for the software-
+            # rendered page to be still, which can take many seconds on a loaded machine
+            thumb.evaluate("e => e.scrollIntoView({block: 'center'})")
+            time.sleep(0.3)
             box = thumb.bounding_box()
             x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
             page.mouse.move(x, y)

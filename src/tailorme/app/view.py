@@ -150,7 +150,9 @@ def view_cmd(scan: Optional[Path] = typer.Argument(None, help="skin to edit (OBJ
              port: int = typer.Option(DEFAULT_PORT, "--port", help="TCP port"),
              host: str = typer.Option("127.0.0.1", "--host",
                                       help="address to bind (default: this machine only)"),
-             seed: int = typer.Option(0, "--seed", help="seed of the first sampled person")):
+             seed: int = typer.Option(0, "--seed", help="seed of the first sampled person"),
+             threads: int = typer.Option(0, "--threads", help="torch threads (0: torch's "
+                                         "default; 1 is steadier when the CPU is shared)")):
     """The interactive editor in the browser: sliders, skin / wrap / bones, export."""
     from ..core.template import load_template
 
@@ -160,6 +162,8 @@ def view_cmd(scan: Optional[Path] = typer.Argument(None, help="skin to edit (OBJ
         import viser  # noqa: F401
     except ImportError:
         raise TailorMeError(f"tailorme view needs viser: {INSTALL_HINT}") from None
+    if threads < 0:
+        raise TailorMeError(f"--threads {threads}: give 0 (default) or a positive count")
     check_port(host, port)
     if scan is not None:  # refuse a bad scan before the model loads
         from ..core.meshio import load_scan
@@ -170,6 +174,10 @@ def view_cmd(scan: Optional[Path] = typer.Argument(None, help="skin to edit (OBJ
                    "it has no login", err=True)
     from .view_body import Models
 
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
     typer.echo(f"loading the {sex} model ...", err=True)
     t0 = time.perf_counter()
     server = ViewServer(Models(), host, port, sex, scan, seed)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import tempfile
 import threading
 import time
@@ -45,8 +46,8 @@ from ..shape.pipeline import Pipeline
 
 #: History entries kept per session (each holds a post-processed body, about 3 MB).
 MAX_HISTORY = 50
-#: Finite-difference step of a preview's first gain, and the largest preview step, in units
-#: of a measurement's code direction (its z-score).
+#: Finite-difference step of :meth:`Models.gains`, and the largest preview step, in units of a
+#: measurement's code direction (its z-score).
 PROBE_STEP, MAX_U = 0.5, 4.0
 #: A gain below this fraction of the measurement's SD per unit is not trusted (unit gain then).
 MIN_GAIN = 0.05
@@ -71,6 +72,7 @@ class Models:
         self.paths = dict(paths or {})
         self.device = device
         self._pipes: dict[str, Pipeline] = {}
+        self._gains: dict[str, dict] = {}
         self._locks = {s: threading.Lock() for s in SEXES}
         self._loading = threading.Lock()
 
@@ -80,11 +82,36 @@ class Models:
         with self._loading:
             if sex not in self._pipes:
                 model = TailorMe.load(self.paths.get(sex, sex), self.template, self.device)
-                self._pipes[sex] = Pipeline(model).warm()
+                pipe = Pipeline(model).warm()
+                self._gains[sex] = self._measure_gains(pipe)
+                self._pipes[sex] = pipe
             return self._pipes[sex]
 
     def lock(self, sex: str) -> threading.Lock:
         return self._locks[sex]
+
+    def gains(self, sex: str) -> dict:
+        """Metres of each measurement per unit of its code direction (the editor's, confined
+        to the measurement's region as edits are), by a finite difference at the latent mean,
+        measured once per model. The decoder follows an injected z-score only partly (the
+        waist by about a fifth), so the previews step by these instead of the population SD."""
+        self.pipeline(sex)
+        return self._gains[sex]
+
+    def _measure_gains(self, pipe: Pipeline) -> dict:
+        model, editor = pipe.model, pipe.editor
+        mean = model.latent_gaussian()[0]
+        base = model.decode(mean[None]).double().cpu().numpy()[0]
+        m0 = measure(Layers.from_sample(base), self.template)
+        out = {}
+        for k, d in zip(model.measurements, editor.directions()):
+            w = (region_weights(self.template, [k], editor.config.falloff)
+                 if editor.config.local else None)
+            wraps, skins = editor.outputs(mean + PROBE_STEP * d, None, base, w)
+            g = (measure(Layers(wraps[0], skins[0]), self.template)[k] - m0[k]) / PROBE_STEP
+            sd = model.measurement_std(k)
+            out[k] = g if g > MIN_GAIN * sd else sd  # a dead or reversed response
+        return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -250,21 +277,12 @@ class Session:
         wraps, skins = self.pipeline().editor.outputs(code, b.raw.skin, b.base, weights)
         return Layers(b.raw.wrap + wraps[0] - b.base[:N_WRAP], skins[0])
 
-    def _gain(self, b: Body, k: str, weights, sign: float) -> float:
-        """Metres of measurement ``k`` per unit of its code direction at body ``b``: a
-        finite difference of one decode, then secant updates from the previews (the decoder
-        follows an injected value only partly, so the unit step of the z-score undershoots)."""
+    def _gain(self, b: Body, k: str) -> float:
+        """Metres of measurement ``k`` per unit of its code direction near body ``b``: the
+        model's (:meth:`Models.gains`), then secant updates from this body's previews."""
         if self._gains.get("body") is not b:
             self._gains = {"body": b, "raw": measure(b.raw, self.template)}
-        if k not in self._gains:
-            i = self.pipeline().model.measurements.index(k)
-            u = PROBE_STEP * (1.0 if sign >= 0 else -1.0)
-            code = b.code + u * self.pipeline().editor.directions()[i]
-            m = measure(self._layers(b, code, weights), self.template)[k]
-            g = (m - self._gains["raw"][k]) / u
-            sd = self.pipeline().model.measurement_std(k)
-            self._gains[k] = g if g > MIN_GAIN * sd else sd  # a dead or reversed response
-        return self._gains[k]
+        return self._gains.get(k) or self.models.gains(b.sex)[k]
 
     def preview(self, targets: dict | None = None, latents: dict | None = None) -> Preview:
         """The fast path: the current body with measurement ``targets`` (m) and ``latents``
@@ -280,7 +298,7 @@ class Session:
         code, steps = b.code.copy(), {}
         for k, t in targets.items():
             change = float(t) - b.measured[k]
-            u = float(np.clip(change / self._gain(b, k, weights, change), -MAX_U, MAX_U))
+            u = float(np.clip(change / self._gain(b, k), -MAX_U, MAX_U))
             code += u * editor.directions()[model.measurements.index(k)]
             steps[k] = u
         for i, v in latents.items():
@@ -360,6 +378,7 @@ def bench(n: int = 50, sex: str = "female", measurement: str = "waist") -> dict:
     t0 = time.perf_counter()
     body = s.commit(s.request_with({measurement: float(targets[-1])}))
     return {"n": n, "measurement": measurement, "sex": sex,
+            "loadavg_1min": os.getloadavg()[0],
             "change_mm": 1000 * float(targets[-1] - start),
             "torch_threads": torch.get_num_threads(),
             "preview_median_ms": 1000 * float(np.median(times)),
@@ -377,4 +396,10 @@ if __name__ == "__main__":  # pragma: no cover
     p = argparse.ArgumentParser(description=bench.__doc__)
     p.add_argument("--bench", type=int, default=50)
     p.add_argument("--sex", default="female")
-    print(json.dumps(bench(p.parse_args().bench, p.parse_args().sex), indent=1))
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    a = p.parse_args()
+    if a.threads:
+        import torch
+
+        torch.set_num_threads(a.threads)
+    print(json.dumps(bench(a.bench, a.sex), indent=1))

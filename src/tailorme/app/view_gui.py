@@ -337,7 +337,9 @@ class ClientView:
     # scene -----------------------------------------------------------------------------------
     def _build_scene(self) -> None:
         sc, t = self.client.scene, self.template
-        sc.add_grid("/floor", width=4.0, height=4.0, plane="xz", cell_size=0.25)
+        # no shadows: a shadow pass doubles the drawing of 150k triangles per frame
+        sc.add_grid("/floor", width=4.0, height=4.0, plane="xz", cell_size=0.25,
+                    shadow_opacity=0.0)
         faces = {"skin": t.skin_faces, "wrap": t.skin_faces, "bones": t.bones.faces}
         empty = {"skin": t.mean_skin, "wrap": t.mean_skin, "bones": t.bones.vertices}
         self.nodes = {}
@@ -347,7 +349,7 @@ class ClientView:
                 self.nodes[group, k] = sc.add_mesh_simple(
                     f"/{group}/{k}", empty[k], faces[k], color=COLORS[k],
                     opacity=0.5 if k == "skin" else None, side="double" if k == "skin"
-                    else "front", visible=False)
+                    else "front", visible=False, cast_shadow=False, receive_shadow=False)
         self.nodes["displacement"] = None
 
     def camera(self, name: str) -> None:
@@ -396,7 +398,8 @@ class ClientView:
                                process=False)
         with self._scene_lock:
             self.nodes["displacement"] = self.client.scene.add_mesh_trimesh(
-                "/after/displacement", mesh, visible=self.mode.value != "before")
+                "/after/displacement", mesh, visible=self.mode.value != "before",
+                cast_shadow=False, receive_shadow=False)
         self.legend.content = (f"displacement from the original body along its normals: "
                                f"blue {-lim:.0f} mm (inwards) .. red +{lim:.0f} mm (outwards)")
 
