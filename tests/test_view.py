@@ -229,7 +229,10 @@ def server():
     s.kill()
 
 
+@pytest.fixture(scope="module")
 def chromium() -> str:
+    """The system's Chromium (Playwright cannot fetch its own browser here); checked before
+    the server starts, so a machine without it skips at once."""
     path = shutil.which("chromium") or shutil.which("chromium-browser")
     if path is None:
         pytest.skip("headless Chromium not installed (apt-get install chromium; .ci/run does "
@@ -267,14 +270,14 @@ def _changed_pixels(a: bytes, b: bytes) -> int:
     return int((np.abs(x - y).max(axis=2) > 40).sum())
 
 
-def test_browser_slider_mesh_label_export_tabs_upload(server, tmp_path):
+def test_browser_slider_mesh_label_export_tabs_upload(chromium, server, tmp_path):
     """Open the page, drag the waist slider, see the body and the label change, export and
     check the files, a second tab keeps its own body, a bad upload is one line."""
     from playwright.sync_api import sync_playwright
 
     from tailorme.core.io import read_mesh
 
-    exe = chromium()
+    exe = chromium
     out = Path(os.environ.get("TAILORME_ARTEFACTS") or tmp_path)
     out.mkdir(parents=True, exist_ok=True)
     with sync_playwright() as pw:

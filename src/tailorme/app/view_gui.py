@@ -34,8 +34,8 @@ from .view_body import Session
 RELEASE_S = 0.5
 #: Slider range: the population mean +- this many SD (the model accepts +-4 SD).
 RANGE_SD = 3.0
-#: Offset of the "before" body in side-by-side view, metres along x.
-SIDE_BY_SIDE_X = -1.3
+#: Offset of the "before" body in side-by-side view per camera (to the screen's left), metres.
+SIDE_BY_SIDE = {"front": (-1.3, 0.0, 0.0), "side": (0.0, 0.0, 0.9)}
 COLORS = {"skin": (228, 186, 160), "wrap": (196, 72, 62), "bones": (236, 230, 208)}
 #: Camera presets (position, look-at), metres; the body faces +z, +y up, vertical FOV below.
 CAMERAS = {"front": ((0.0, 0.95, 2.9), (0.0, 0.88, 0.0)),
@@ -74,6 +74,7 @@ class ClientView:
         self._last_event = 0.0
         self._stop = False
         self._scene_lock = threading.RLock()   # toggles (viser's pool) vs the worker
+        self._view = "front"                   # the last camera preset
         self.template = models.template
         self._build_gui(sex)
         self._build_scene()
@@ -241,8 +242,9 @@ class ClientView:
                                          initial_value="after")
             self.colormap = gui.add_checkbox("displacement colour map", initial_value=False)
             self.legend = gui.add_markdown("")
-            for h in (*self.show.values(), self.opacity, self.mode, self.colormap):
+            for h in (*self.show.values(), self.opacity, self.colormap):
                 h.on_update(lambda e: self._apply_visibility())
+            self.mode.on_update(lambda e: self.camera(self._view))  # aimed at both bodies
             for name in CAMERAS:
                 gui.add_button(f"{name} camera").on_click(
                     lambda e, name=name: self.camera(name))
@@ -353,9 +355,11 @@ class ClientView:
         self.nodes["displacement"] = None
 
     def camera(self, name: str) -> None:
+        self._view = name
+        self._apply_visibility()
         pos, look = (np.array(v) for v in CAMERAS[name])
         if self.mode.value == "side by side":
-            shift = np.array([0.5 * SIDE_BY_SIDE_X, 0.0, 0.0])
+            shift = 0.5 * np.array(SIDE_BY_SIDE[name])
             pos, look = pos * 1.3 + shift, look + shift
         cam = self.client.camera
         cam.up_direction = (0.0, 1.0, 0.0)
@@ -372,7 +376,7 @@ class ClientView:
         with self.client.atomic():
             self.nodes["after"].visible = mode != "before"
             self.nodes["before"].visible = mode != "after"
-            self.nodes["before"].position = ((SIDE_BY_SIDE_X, 0.0, 0.0)
+            self.nodes["before"].position = (SIDE_BY_SIDE[self._view]
                                              if mode == "side by side" else (0.0, 0.0, 0.0))
             for g in ("after", "before"):
                 for k in ("skin", "wrap", "bones"):
