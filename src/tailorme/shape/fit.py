@@ -12,10 +12,24 @@ skin error ``mean |g_skin(z) - X|`` of the decoded sample over the 103-entry cod
   refinement steps. The encoder needs both layers: the wrap is first guessed as the skin minus
   the mean soft-tissue offsets (rotated with the local surface normal), the skin girths are
   measured on the scan itself and the lengths on the guessed wrap; the decoded wrap replaces
-  the guess for the next encoder pass (3 passes); then ``refine_steps`` (10) Adam steps with
+  the guess for the next encoder pass (6 passes: each also re-centres the scan, see below;
+  on a decoded sample moved by the alignment, 3 passes left 5.3 mm outside E, 6 left 4.3 mm
+  at the same fit time, since a pass costs no backward); then ``refine_steps`` (10) Adam steps with
   the viewer's settings and the best evaluated code is kept. On 4 test subjects of the open
   population this gave a skin / wrap MAE of 4.3 / 3.6 mm against 5.0 / 4.5 mm for the paper's
   procedure (early model; see ``bench/fit_edit.py`` for the shipped one).
+
+Translation (ours, ``translate=True``, the default): the decoder places every body where the
+population stands, so a scan already aligned to the model frame by Procrustes (turned about
++y and moved centroid onto centroid, :mod:`tailorme.core.align`) can still sit some mm off
+where its own decode would stand: a belly or a posture moves the centroid. The L1 loss is
+therefore minimised over the code *and* a translation t per scan. For a fixed decode the L1
+minimiser over t is the per-axis median of the residual, so t is set to that median (outside
+E, whose heads and hands scans often lack) at every step and encoder pass: exact, no extra
+parameter, no learning rate. The result is returned in the model's frame: ``target`` is the
+scan moved by -t (``translation`` holds t), which is what post-processing and edits use.
+On a decoded female sample (seed 2) that the centroid alignment moved by 18 mm, the skin
+error was 5.75 mm without it, 3.77 mm with it (3 encoder passes), 3.50 mm for the unmoved body.
 
 Both are bounded: ``max_steps`` / ``refine_steps`` optimiser steps and ``max_seconds`` of wall
 time (:attr:`FitResult.stopped` says when a bound, not the stopping rule, ended a fit).
@@ -52,11 +66,12 @@ class FitConfig:
     max_steps: int = 100
     stop_degrade: float = 0.10
     stop_improve: float = 0.0015
-    encoder_passes: int = 3
+    encoder_passes: int = 6
     refine_steps: int = 10
     refine_lr: float = 0.075
     refine_betas: tuple[float, float] = (0.5, 0.5)
     max_seconds: float = 300.0
+    translate: bool = True
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -81,6 +96,8 @@ class FitResult:
     seconds: float
     method: str
     history: list = field(default_factory=list)  # mean loss (mm) per step
+    #: (B, 3) m: the scan was moved by ``-translation`` into ``target`` (see ``translate``)
+    translation: np.ndarray | None = None
     #: ``None`` when the fit's own rule ended it; ``"steps"`` (the paper method's
     #: ``max_steps`` reached with rows still improving) or ``"seconds"`` (``max_seconds``)
     stopped: str | None = None
@@ -116,6 +133,15 @@ class Fitter:
         self._cut = t.cut_to_full
         self._offset = t.mean_skin[self._cut] - t.mean_wrap
         self._mean_normals = vertex_normals(t.mean_skin, t.skin_faces)[self._cut]
+        self._outside = torch.as_tensor(t.full_to_cut >= 0, device=model.device)
+
+    def _shift(self, decoded_skin, target):
+        """(B, 1, 3) L1-optimal translation of each decoded skin onto its target: the per-axis
+        median of ``target - decoded`` outside E (zeros when ``translate`` is off)."""
+        if not self.config.translate:
+            return torch.zeros((len(target), 1, 3), dtype=target.dtype, device=target.device)
+        res = (target - decoded_skin)[:, self._outside]
+        return res.median(dim=1, keepdim=True).values
 
     # wrap guess ----------------------------------------------------------------------------
     def guess_wrap(self, skin: np.ndarray) -> np.ndarray:
@@ -145,10 +171,14 @@ class Fitter:
             z0 = self.amortised_start(target)
             code, steps, hist, stopped = self._adam(z0, target, cfg.refine_lr, cfg.refine_betas,
                                                     cfg.refine_steps, False, deadline, progress)
-        x = self.model.decode(code).double().cpu().numpy()
+        xt = self.model.decode(code).double()
+        shift = self._shift(xt[:, N_WRAP:], torch.as_tensor(target, device=xt.device))
+        x, shift = xt.cpu().numpy(), shift.cpu().numpy()
+        moved = target - shift
         layers = [Layers.from_sample(s) for s in x]
-        return FitResult(code, layers, target, skin_mae_mm(x[:, N_WRAP:], target), steps,
-                         time.perf_counter() - t0, cfg.method, hist, stopped)
+        return FitResult(code, layers, moved, skin_mae_mm(x[:, N_WRAP:], moved), steps,
+                         time.perf_counter() - t0, cfg.method, hist, translation=shift[:, 0],
+                         stopped=stopped)
 
     def amortised_start(self, target: np.ndarray) -> np.ndarray:
         """(B, 103) encoder codes of the skins (with guessed, then decoded, wraps)."""
@@ -157,10 +187,14 @@ class Fitter:
         t, layout = self.template, self.model.layout
         girths = measure_batch(skins=target, template=t)  # exact: measured on the scans
         wraps = np.stack([self.guess_wrap(s) for s in target])
+        moved = target
         for _ in range(max(1, self.config.encoder_passes)):
             meas = layout.measurement_matrix({**measure_batch(wraps=wraps, template=t), **girths})
-            code = self.model.encode(np.concatenate([wraps, target], axis=1), meas)
-            wraps = self.model.decode(code).double().cpu().numpy()[:, :N_WRAP]
+            code = self.model.encode(np.concatenate([wraps, moved], axis=1), meas)
+            x = self.model.decode(code).double()
+            tgt = torch.as_tensor(target, device=x.device)
+            moved = (tgt - self._shift(x[:, N_WRAP:], tgt)).cpu().numpy()  # next pass's scan
+            wraps = x.cpu().numpy()[:, :N_WRAP]
         return code
 
     def _adam(self, z0, target, lr, betas, max_steps, viewer: bool, deadline: float,
@@ -188,7 +222,8 @@ class Fitter:
                 stopped = "seconds"
                 break
             x = self.model.decode(z, grad=True)
-            per = (x[:, N_WRAP:] - tgt).abs().mean(dim=(1, 2))
+            skin = x[:, N_WRAP:]
+            per = (skin + self._shift(skin.detach(), tgt) - tgt).abs().mean(dim=(1, 2))
             loss = per.detach().double().cpu().numpy()
             hist.append(float(1000 * loss.mean()))
             if progress is not None:

@@ -116,11 +116,15 @@ class Outcome:
 
 
 def _fit_notes(res, config: FitConfig) -> list[str]:
+    notes = []
     if res.stopped == "steps":
-        return [f"the fit stopped at its bound of {config.max_steps} steps"]
+        notes.append(f"the fit stopped at its bound of {config.max_steps} steps")
     if res.stopped == "seconds":
-        return [f"the fit stopped at its bound of {config.max_seconds:g} s"]
-    return []
+        notes.append(f"the fit stopped at its bound of {config.max_seconds:g} s")
+    if res.translation is not None and np.abs(res.translation[0]).max() > 5e-4:
+        mm = ", ".join(f"{1000 * v:+.1f}" for v in -res.translation[0])
+        notes.append(f"the fit moved the scan by ({mm}) mm to where the model stands")
+    return notes
 
 
 class Pipeline:
