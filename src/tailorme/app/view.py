@@ -32,6 +32,7 @@ from typing import Optional
 
 import typer
 
+from ..core.sex import Sex
 from ..errors import TailorMeError
 
 DEFAULT_PORT = 8080
@@ -156,8 +157,7 @@ def view_cmd(scan: Optional[Path] = typer.Argument(None, help="skin to edit (OBJ
     """The interactive editor in the browser: sliders, skin / wrap / bones, export."""
     from ..core.template import load_template
 
-    if sex not in ("male", "female"):
-        raise TailorMeError(f"unknown sex {sex!r} (use male or female)")
+    sex = Sex.parse(sex).value
     try:
         import viser  # noqa: F401
     except ImportError:

@@ -36,7 +36,7 @@ import numpy as np
 from ..core.layers import Layers
 from ..core.measure import measure
 from ..core.meshio import load_scan
-from ..core.sex import SEXES
+from ..core.sex import SEXES, Sex
 from ..core.template import N_WRAP, load_template
 from ..errors import InvalidInputError
 from ..shape.edit import EditRequest, region_weights
@@ -77,8 +77,7 @@ class Models:
         self._loading = threading.Lock()
 
     def pipeline(self, sex: str) -> Pipeline:
-        if sex not in SEXES:
-            raise InvalidInputError(f"unknown sex {sex!r} (use male or female)")
+        sex = Sex.parse(sex).value
         with self._loading:
             if sex not in self._pipes:
                 model = TailorMe.load(self.paths.get(sex, sex), self.template, self.device)

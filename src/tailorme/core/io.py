@@ -1,6 +1,6 @@
 """Readers and writers for the template's file formats and for meshes.
 
-Formats (../shared/docs/reference-viewer.md, section 2.2):
+Formats (those of the template data and the authors' viewer, github.com/mbotsch/TailorMe):
 
 * OFF / OBJ / PLY (ASCII or binary little-endian; written binary) triangle meshes, read to ``(n, 3) float64`` vertices and
   ``(m, 3) int64`` faces. OBJ ``o`` groups are kept as named parts.

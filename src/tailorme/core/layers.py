@@ -69,7 +69,7 @@ class Layers:
 
         With ``shrink`` the E part moves inwards along the angle-weighted vertex normals of
         the assembled wrap by ``template.wrap_shrink`` (0.5 mm hands, ~1 mm face, 1.5 mm toes,
-        7.5 mm back of the head; reference-viewer.md 5.3).
+        7.5 mm back of the head; the authors' viewer, its head stitching).
         """
         full = self.skin.copy()
         full[template.cut_to_full] = self.wrap

@@ -47,7 +47,7 @@ __all__ = [
     "MeshStyle", "Panel", "render_layers", "VIEWS", "SKIN_COLOR", "WRAP_COLOR", "DEFAULT_COLOR",
 ]
 
-#: Skin and bone/wrap colours of the reference viewer (reference-viewer.md, "Display").
+#: Skin and bone/wrap colours of the authors' viewer (github.com/mbotsch/TailorMe).
 SKIN_COLOR = (0.698, 0.631, 0.808)
 WRAP_COLOR = (0.945, 0.859, 0.694)
 DEFAULT_COLOR = (0.78, 0.78, 0.78)

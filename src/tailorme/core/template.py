@@ -25,6 +25,7 @@ import numpy as np
 
 from ..errors import TemplateNotFoundError
 from .io import Mesh, read_mesh, read_ndar, read_sel, read_vw
+from .sex import Sex
 
 N_SKIN = 23752
 N_WRAP = 13391
@@ -146,8 +147,7 @@ class Template:
 
         These are 1.80 m tall and not aligned with the mean.
         """
-        if sex not in ("male", "female"):
-            raise ValueError(f"unknown sex {sex!r} (use 'male' or 'female')")
+        sex = Sex.parse(sex).value
         return self.derived(("template_wrap", sex),
                             lambda: read_mesh(self.path / f"template_{sex}_skel.off").vertices)
 

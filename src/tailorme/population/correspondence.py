@@ -31,13 +31,15 @@ from scipy.spatial import cKDTree
 from ..cache import cache_path, input_key
 from ..errors import InvalidInputError, TailorMeError
 from ..core.io import atomic_path
+from ..core.sex import Sex
 from ..mesh.closest import NearestFaces, closest_point_on_triangles
 from ..mesh.geometry import adjacency, enclosed_volume, face_normals, vertex_normals
 from ..mesh.nricp import fit_surface, flipped
 
 ALGO_VERSION = "corr-1"
 N_ANNY = 13718
-SEXES = {"male": 0.0, "female": 1.0}
+#: Anny's gender phenotype of each sex
+GENDER = {"male": 0.0, "female": 1.0}
 REFERENCE_AGE = 0.8  # ~40 years on Anny's calibrated age curve (adults are 0.77-0.83)
 ARM_BONES = ("clavicle", "shoulder01", "upperarm", "lowerarm", "wrist", "finger", "metacarpal")
 HAND_BONES = ("wrist", "finger", "metacarpal")
@@ -79,9 +81,7 @@ def template_to_anny(x):
 
 
 def _check_sex(sex: str) -> float:
-    if sex not in SEXES:
-        raise InvalidInputError(f"unknown sex {sex!r} (use 'male' or 'female')")
-    return SEXES[sex]
+    return GENDER[Sex.parse(sex).value]
 
 
 def anny_model(sex: str | None = None, local_changes: str = "none"):
