@@ -291,22 +291,22 @@ def main(argv=None) -> int:
     tmp_cache = tempfile.mkdtemp(prefix="tailorme-bench-cache-")
     try:
         os.environ["TAILORME_CACHE"] = os.path.join(tmp_cache, "a")
-        T._cache.pop("soft_tissue", None)
+        T.forget("soft_tissue")
         t = time.perf_counter()
         soft_tissue_layer(T)
         res["split_cold_s"] = time.perf_counter() - t
-        T._cache.pop("soft_tissue", None)
+        T.forget("soft_tissue")
         t = time.perf_counter()
         soft_tissue_layer(T)
         res["split_warm_s"] = time.perf_counter() - t
         os.environ["TAILORME_CACHE"] = os.path.join(tmp_cache, "b")
-        T._cache.pop("soft_tissue", None)
+        T.forget("soft_tissue")
         t = time.perf_counter()
         VolumetricTransfer(T)
         res["factor_cold_cache_s"] = time.perf_counter() - t
         builds = []
         for _ in range(2):
-            T._cache.pop("soft_tissue", None)
+            T.forget("soft_tissue")
             t = time.perf_counter()
             vt = VolumetricTransfer(T)
             builds.append(time.perf_counter() - t)
