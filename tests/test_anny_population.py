@@ -82,7 +82,9 @@ def test_equal_skeletal_parameters_give_identical_wraps(few, gen):
     sk0 = AP.take(sk, [0, 0])
     so12 = AP.take(so, [1, 2])
     w, _ = gen.wraps(sk0)
-    assert np.array_equal(w[0], wraps[0]) and np.array_equal(w[1], wraps[0])
+    # bit for bit with one thread; with more, the resolver's threaded sums differ with the
+    # batch by float noise (4.9e-9 m measured with OMP_NUM_THREADS=2, 0 with 1)
+    assert np.abs(w[0] - wraps[0]).max() < 1e-7 and np.abs(w[1] - wraps[0]).max() < 1e-7
     s = gen.skins(sk0, so12)
     assert np.abs(s[0] - s[1]).max() > 5e-3  # the soft tissue does change the skin
     # the wrap follows the skeleton: a taller skeleton gives a longer wrap

@@ -15,6 +15,13 @@ Height, weight, muscle and proportions follow Anny's WHO-calibrated conditional 
 distributions for the sex and age; local changes are N(0, sd) clipped to +-2 sd, mirrored
 left/right. Soft-tissue values are bounded below by the *lean* values (:data:`LEAN`).
 
+That is sampling recipe ``open-v1`` (the default; recipes keep the keys, and so the hashes,
+they had before recipes had a ``sampling`` field). Recipe ``real-v2``
+(:mod:`tailorme.population.calibrate`, ``tailorme population build --recipe real-v2``) draws
+ANSUR II-calibrated adults with tails, every regional local change and a standing pose per
+subject (:mod:`tailorme.population.pose`, part of the skeletal parameters: the lean body, and
+so the wrap, carries it).
+
 Layers of a subject (:class:`AnnyPopulation`):
 
 * skin: Anny(skeletal, soft) posed to the template's A-pose and mapped into template topology
@@ -94,6 +101,9 @@ class PopulationConfig:
     age_years: tuple[float, float] = (18.0, 65.0)
     local_change_scale: float = 1.0
     batch: int = 32
+    #: sampling recipe: "open-v1" (Anny's own distributions, the default) or "real-v2"
+    #: (calibrated to ANSUR II, tails, shape variety, poses: :mod:`.calibrate`)
+    sampling: str = "open-v1"
 
     def recipe(self, template: Template) -> dict:
         """What makes this population anywhere: the generator version (:data:`RECIPE`), the
@@ -102,7 +112,9 @@ class PopulationConfig:
                 "seed": int(self.seed), "age_years": [float(a) for a in self.age_years],
                 "local_change_scale": float(self.local_change_scale),
                 "batch": int(self.batch), "anny_version": anny_version(),
-                "template_hash": template.hash}
+                "template_hash": template.hash,
+                # open-v1 recipes keep their keys (and hashes) from before the field
+                **({} if self.sampling == "open-v1" else {"sampling": str(self.sampling)})}
 
     @classmethod
     def from_recipe(cls, recipe: dict, template: Template) -> "PopulationConfig":
@@ -122,7 +134,8 @@ class PopulationConfig:
             return cls(sex=str(recipe["sex"]), n=int(recipe["n"]), seed=int(recipe["seed"]),
                        age_years=tuple(float(a) for a in recipe["age_years"]),
                        local_change_scale=float(recipe["local_change_scale"]),
-                       batch=int(recipe["batch"]))
+                       batch=int(recipe["batch"]),
+                       sampling=str(recipe.get("sampling", "open-v1")))
         except (KeyError, TypeError, ValueError) as exc:
             raise InvalidInputError(f"population recipe is incomplete ({exc})") from None
 
@@ -161,6 +174,12 @@ def sample_parameters(config: PopulationConfig) -> dict[str, dict[str, np.ndarra
 
     if config.sex not in ("male", "female"):
         raise ValueError(f"unknown sex {config.sex!r}")
+    if config.sampling != "open-v1":
+        from .calibrate import RECIPES, sample_real_v2
+
+        if config.sampling not in RECIPES:
+            raise ValueError(f"unknown sampling recipe {config.sampling!r} (use {RECIPES})")
+        return sample_real_v2(config.sex, config.n, config.seed, config.local_change_scale)
     model = anny_model(config.sex)
     dist = SimpleShapeDistribution(model)
     n, s = config.n, config.local_change_scale
@@ -285,15 +304,18 @@ class AnnyPopulation:
         import torch
 
         from .correspondence import posed
+        from .pose import subject_pose
 
         both = {**skeletal, **soft}
         ph = {k: np.asarray(both[k], dtype=np.float64)
               for k in ("gender", "age", "height", "proportions", "weight", "muscle")}
         local = anny_local_changes({k: v for k, v in both.items()
-                                    if k in SKELETAL_CHANGES or k in SOFT_CHANGES})
+                                    if k in SKELETAL_CHANGES or k in SOFT_CHANGES
+                                    or k in self.model.local_change_labels})
         n = len(ph["height"])
+        pose = subject_pose(self.template, self.sex, self.model, skeletal, n)  # real-v2 poses
         with torch.no_grad():
-            return posed(self.model, ph, self.corr.pose_tensor(n), local, batch=n, outputs=True)
+            return posed(self.model, ph, pose, local, batch=n, outputs=True)
 
     def _on_bones(self, out: dict, bones) -> np.ndarray:
         """Linear blend skinning of ``out``'s rest mesh onto posed ``bones`` (B, 104, 4, 4),

@@ -17,7 +17,8 @@ like them:
    :data:`SOFT` (breasts, belly, buttocks, hips, thighs, calves, upper arms, forearms,
    pectorals, back, neck and face fat). Each is N(0, sd) clipped to +-2.5 sd, ``l-``/``r-``
    pairs one value (bodies are near symmetric); sd ~0.2-0.4 of the slider's +-1 (its
-   extreme), breasts wider for women, pectorals for men.
+   extreme), breasts wider for women, pectorals for men; the regional fat changes' means
+   follow the target's BMI (:data:`ADIPOSITY`).
 3. **Controls.** Nine parameters, a lever per calibrated quantity (:data:`CONTROLS`):
    ``height`` (stature), ``weight`` and ``muscle`` (mass; they split it between fat and
    muscle, the muscle pulled towards the subject's draw from Anny's Beta distribution for its
@@ -101,6 +102,18 @@ SOFT = {
     "torso-vshape-incr": (0.25, 0.2), "torso-scale-depth-incr": (0.2, 0.2),
     "neck-double-incr": (0.3, 0.3), "head-fat-incr": (0.3, 0.3),
 }
+#: Regional fat follows overall adiposity: these soft changes' means move by the given amount
+#: per SD of the target's log BMI (ANSUR's SD for the sex; z clipped to -3 .. 5), so heavy
+#: bodies carry fat on arms, thighs, belly, buttocks, breasts, neck and face, as real ones do,
+#: and reach BMI 50 within the sliders' range.
+ADIPOSITY = {
+    "upperarm-fat-incr": 0.12, "lowerarm-fat-incr": 0.08, "upperleg-fat-incr": 0.12,
+    "lowerleg-fat-incr": 0.08, "stomach-pregnant-incr": 0.1, "buttocks-volume-incr": 0.1,
+    "breast-volume-vert-up": 0.1, "neck-double-incr": 0.12, "head-fat-incr": 0.1,
+    "measure-upperarm-circ-incr": 0.08, "measure-thigh-circ-incr": 0.08,
+    "measure-calf-circ-incr": 0.05, "measure-neck-circ-incr": 0.08,
+}
+ADIPOSITY_Z = (-3.0, 5.0)
 #: Anny labels with a left and a right copy (``l-``/``r-`` prefixes), set to one value.
 SIDED = ("leg-valgus-incr", "hand-scale-incr", "foot-scale-incr", "upperarm-fat-incr",
          "lowerarm-fat-incr", "upperleg-fat-incr", "lowerleg-fat-incr", "upperarm-muscle-incr",
@@ -268,8 +281,15 @@ def to_parameters(sex: str, c: np.ndarray, f: dict, years: np.ndarray) -> dict:
     return {"skeletal": skeletal, "soft": soft}
 
 
-def draw_free(sex: str, streams, years: np.ndarray, scale: float = 1.0) -> dict:
-    """Free parameters (name -> (n,)) of subjects with their own ``streams`` and ages."""
+def adiposity(sex: str, bmi: np.ndarray, ansur=None) -> np.ndarray:
+    """(n,) z-scores of log BMI against ANSUR's, clipped to :data:`ADIPOSITY_Z`."""
+    log = np.log((ansur or load_ansur(sex)).values["bmi"])
+    return np.clip((np.log(bmi) - log.mean()) / log.std(), *ADIPOSITY_Z)
+
+
+def draw_free(sex: str, streams, years: np.ndarray, fat: np.ndarray, scale: float = 1.0) -> dict:
+    """Free parameters (name -> (n,)) of subjects with their own ``streams``, ages and
+    :func:`adiposity` z-scores ``fat``."""
     import torch
     from anny.shape_distribution import SimpleShapeDistribution
     from scipy.stats import beta as beta_dist
@@ -294,7 +314,7 @@ def draw_free(sex: str, streams, years: np.ndarray, scale: float = 1.0) -> dict:
     sds = {**SKELETAL, **{k: v[col] for k, v in SOFT.items()}}
     z = np.array([r.normal(size=len(sds)) for r in streams]).reshape(len(streams), len(sds))
     for j, (k, sd) in enumerate(sds.items()):
-        out[k] = np.clip(z[:, j], -CLIP_SD, CLIP_SD) * sd * scale
+        out[k] = np.clip(z[:, j], -CLIP_SD, CLIP_SD) * sd * scale + ADIPOSITY.get(k, 0.0) * fat
     poses = [draw_pose(r, scale) for r in streams]
     out.update({k: np.array([p[k] for p in poses]) for k in pose_names()})
     return out
@@ -333,7 +353,8 @@ def sample_real_v2(sex: str, n: int, seed: int, scale: float = 1.0, calibration=
     streams = [np.random.default_rng([seed, k, 2]) for k in range(start, start + n)]
     targets = [draw_targets(sex, r, ansur, tails) for r in streams]
     years = np.array([t["age"] for t in targets])
-    free = draw_free(sex, streams, years, scale)
+    bmi = np.array([t["mass"] / t["stature"] ** 2 for t in targets])
+    free = draw_free(sex, streams, years, adiposity(sex, bmi, ansur), scale)
     y = standardise([[t[k] for k in TARGETS] for t in targets], cal)
     fmat = np.stack([free[k] for k in cal["free"]], axis=1)
     neutral = np.repeat(np.array([v[3] for v in CONTROLS.values()])[None], n, axis=0)

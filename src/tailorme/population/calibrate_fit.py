@@ -24,7 +24,8 @@ from ..core.anthropometry import measure_ansur_batch
 from ..core.io import write_text_atomic
 from .anny import AnnyPopulation, anny_version
 from .ansur import load_ansur
-from .calibrate import (CALIBRATION_FILE, CONTROLS, TARGETS, draw_free, draw_targets,
+from .calibrate import (CALIBRATION_FILE, CONTROLS, TARGETS, adiposity, draw_free,
+                        draw_targets,
                         features, free_names, sample_real_v2, standardise, tail_model,
                         to_parameters)
 
@@ -47,8 +48,10 @@ def measure_parameters(gen: AnnyPopulation, params: dict, batch: int = 32) -> di
 def _proposal(sex: str, n: int, seed: int) -> tuple[dict, np.ndarray, np.ndarray]:
     streams = [np.random.default_rng([seed, k, 7]) for k in range(n)]
     ansur, tails = load_ansur(sex), tail_model(sex)
-    years = np.array([draw_targets(sex, r, ansur, tails)["age"] for r in streams])
-    free = draw_free(sex, streams, years)
+    targets = [draw_targets(sex, r, ansur, tails) for r in streams]
+    years = np.array([t["age"] for t in targets])
+    bmi = np.array([t["mass"] / t["stature"] ** 2 for t in targets])
+    free = draw_free(sex, streams, years, adiposity(sex, bmi, ansur))
     # phenotypes uniform over their range, local-change controls N(0.2, 0.5) in their bounds
     lo, hi, mid = (np.array([v[i] for v in CONTROLS.values()]) for i in (1, 2, 3))
     c = np.array([np.where(np.arange(len(lo)) < 3, r.uniform(lo, hi),

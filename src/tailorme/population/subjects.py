@@ -143,7 +143,8 @@ def recipe_text(recipe: dict | None) -> str:
     """A recipe in a few words, for messages: ``anny-population/1 female n=200 seed=0``."""
     if not recipe:
         return "a population without a recipe"
-    return (f"{recipe.get('recipe')} {recipe.get('sex')} n={recipe.get('n')} "
+    sampling = f" {recipe['sampling']}" if recipe.get("sampling") else ""
+    return (f"{recipe.get('recipe')}{sampling} {recipe.get('sex')} n={recipe.get('n')} "
             f"seed={recipe.get('seed')}")
 
 
