@@ -151,7 +151,6 @@ def test_population_folder_survives_sigkill(tmp_path, template):
     uninterrupted build file by file."""
     import subprocess
     import sys
-    import time
 
     n = 12
     recipe = dict(RECIPE, n=n)
@@ -223,3 +222,9 @@ def test_population_build_cli_refuses_a_foreign_folder(tmp_path):
     before = (other / "population.json").read_text()
     one_line(run("--out", other, "--seed", "0"), "another recipe (seed 5 -> 0)")
     assert (other / "population.json").read_text() == before
+    # the sampling recipe is part of the recipe: a real-v2 build refuses an open-v1 folder
+    one_line(run("--out", other, "--seed", "5", "--recipe", "real-v2"),
+             "another recipe (sampling None -> real-v2)")
+    assert (other / "population.json").read_text() == before
+    one_line(run("--out", tmp_path / "new", "--recipe", "real-v9"), "unknown --recipe")
+    assert not (tmp_path / "new").exists()

@@ -161,6 +161,50 @@ def test_train_resume_after_kill_and_evaluate(pop, template, tmp_path):
     assert (tmp_path / "eval.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_smoothness_loss_weighs_noise_not_offsets(template, mean):
+    from tailorme.learn.train import layers_laplacian, smoothness_loss
+
+    lap = layers_laplacian(template)
+    x = torch.from_numpy(mean.sample()[None].astype(np.float32))
+    one = torch.tensor(1.0)
+    shifted = x + torch.tensor([0.01, -0.02, 0.005])    # a 2 cm offset: no roughness
+    assert float(smoothness_loss(shifted, x, lap, one)) < 1e-7
+    noisy = x + 0.001 * torch.randn(x.shape, generator=torch.Generator().manual_seed(0))
+    val = float(smoothness_loss(noisy, x, lap, one))     # 1 mm noise: ~0.9 mm per coordinate
+    assert 5e-4 < val < 1.5e-3
+    assert float(smoothness_loss(noisy, x, lap, torch.tensor(0.01))) == pytest.approx(val / 0.01)
+
+
+def test_train_warm_start_from_a_checkpoint(pop, template, tmp_path):
+    """--init: the run starts from a checkpoint's weights and statistics (fine-tuning), is
+    named by the checkpoint's checksum, and refuses another sex."""
+    base = TrainConfig(sex="female", epochs=1, quads_per_batch=2, steps_per_epoch=1, seed=3,
+                       quiet=True)
+    train(base, pop, template, tmp_path / "base")
+    init = C.load_checkpoint(tmp_path / "base" / "model.safetensors", template)
+    other = Population("female", tuple(Subject(s.id, s.sex, s.layers.scaled(1.05), {}, s.split)
+                                       for s in pop))
+    cfg = dataclasses_replace(base, seed=4, max_steps=1, smooth=0.5,
+                              init=str(tmp_path / "base" / "model.safetensors"))
+    train(cfg, other, template, tmp_path / "warm")
+    with open(tmp_path / "warm" / "metrics.csv") as fh:
+        assert float(next(csv.DictReader(fh))["smooth"]) > 0   # L_S logged
+    tensors, doc = C.read_tensors(tmp_path / "warm" / "state.safetensors", C.STATE_FORMAT)
+    assert doc["train"]["run"]["init"] == init.meta["sha256"]
+    start = init.model.state_dict()
+    for k in ("x_mean", "x_std", "m_mean", "m_std"):   # the checkpoint's, not ``other``'s
+        assert torch.equal(tensors[f"model.{k}"], start[k]), k
+    # one Adam step moves every weight by at most ~lr from the checkpoint's
+    moved = max(float((tensors[f"model.{k}"] - v).abs().max()) for k, v in start.items())
+    assert 0 < moved <= 1.71e-4 * 1.05
+    with pytest.raises(Exception, match="other settings"):   # another start, same folder
+        train(dataclasses_replace(cfg, init=None), other, template, tmp_path / "warm")
+    with pytest.raises(Exception, match="a female model"):
+        train(dataclasses_replace(cfg, sex="male"),
+              Population("male", tuple(Subject(s.id, "male", s.layers, {}, s.split)
+                                       for s in pop)), template, tmp_path / "male")
+
+
 def dataclasses_replace(cfg, **kw):
     import dataclasses
 

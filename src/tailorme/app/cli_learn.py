@@ -67,7 +67,10 @@ def population_build(
                                  "unfinished build of the same arguments, which is resumed)"),
         fmt: str = typer.Option("ply", "--format", help="mesh format: ply, obj or off"),
         batch: int = typer.Option(32, "--batch", help="bodies per Anny batch (part of the "
-                                  "recipe: it fixes the bits of the result)")):
+                                  "recipe: it fixes the bits of the result)"),
+        recipe: str = typer.Option("open-v1", "--recipe", help="sampling recipe: open-v1 "
+                                   "(Anny's own distributions) or real-v2 (calibrated to "
+                                   "ANSUR II adults, tails, shape variety, standing poses)")):
     """Generate an open population of skeleton/skin pairs from the Anny body model.
 
     Subjects are written as they are made; a killed build rerun with the same arguments
@@ -84,8 +87,12 @@ def population_build(
         raise InvalidInputError(f"--seed must be 0 or more, got {seed}")
     if not 1 <= batch <= MAX_BATCH:
         raise InvalidInputError(f"--batch must be between 1 and {MAX_BATCH}, got {batch}")
+    from ..population.calibrate import RECIPES
+
+    if recipe not in RECIPES:
+        raise InvalidInputError(f"unknown --recipe {recipe!r} (use {', '.join(RECIPES)})")
     template = load_template()
-    config = PopulationConfig(sex=sex.value, n=n, seed=seed, batch=batch)
+    config = PopulationConfig(sex=sex.value, n=n, seed=seed, batch=batch, sampling=recipe)
     # refuses a folder of something else, before the (long) set-up of the generator
     folder = PopulationFolder.open(out, config.recipe(template), template, fmt)
     if folder.done:
@@ -161,7 +168,11 @@ def train_cmd(
         normalize_by_batch: bool = typer.Option(False, "--normalize-by-batch",
                                                 help="divide the cross-correlation by the "
                                                 "number of pairs (paper silent)"),
-        quiet: bool = typer.Option(False, "--quiet")):
+        quiet: bool = typer.Option(False, "--quiet"),
+        init: Optional[Path] = typer.Option(None, "--init", help="start from this model "
+                                            "checkpoint's weights and statistics (fine-tune)"),
+        smooth: float = typer.Option(0.0, "--smooth", help="weight of the smoothness term "
+                                     "(uniform Laplacian of the decoded layers' error; 0: off)")):
     """Train a TailorMe model (resumable; under torchrun one process per rank, DDP)."""
     from ..core.template import load_template
     from ..learn.train import TrainConfig, train
@@ -171,7 +182,8 @@ def train_cmd(
                       quads_per_batch=quads, steps_per_epoch=steps_per_epoch,
                       max_steps=max_steps, seed=seed, checkpoint_every=checkpoint_every,
                       num_workers=workers, cache_dir=str(cache) if cache else None,
-                      device=device, quiet=quiet, normalize_by_batch=normalize_by_batch)
+                      device=device, quiet=quiet, normalize_by_batch=normalize_by_batch,
+                      init=str(init) if init else None, smooth=smooth)
     cfg.resolved()  # every setting checked before the population is read
     if out.exists() and not out.is_dir():
         raise InvalidInputError(f"--out {out}: exists and is not a folder")

@@ -1,4 +1,5 @@
-"""Training the TailorMe autoencoder (paper section 4.2-4.3): Adam on L = L_R + beta * L_Q.
+"""Training the TailorMe autoencoder (paper section 4.2-4.3): Adam on L = L_R + beta * L_Q
+(+ ``smooth`` * L_S, an optional smoothness term beyond the paper: :func:`smoothness_loss`).
 
 :func:`train` runs (or resumes) one run in ``out_dir``:
 
@@ -21,6 +22,9 @@ largest parameter difference between ranks (``ddp_max_param_diff``, 0 when in sy
 Provenance. Checkpoints record the training population by its recipe (when it was generated,
 :mod:`tailorme.population.anny`) and the hashes of its three splits (:func:`population_record`),
 never by a path, so ``tailorme evaluate`` can rebuild it on another machine.
+
+Warm start (``init``, beyond the paper): the run starts from a trained checkpoint's weights
+and statistics, e.g. to fine-tune a shipped model on a new population.
 
 CLI: ``tailorme train --population DIR --sex female --epochs E --out DIR``; DDP:
 ``torchrun --nproc_per_node=2 -m tailorme.app.cli train ...``.
@@ -51,10 +55,12 @@ SEX_DEFAULTS = {
 }
 #: Settings that define a run; resuming with different values is refused.
 RUN_KEYS = ("sex", "lr", "beta", "lam", "seed", "quads_per_batch", "steps_per_epoch",
-            "normalize_by_batch")
+            "normalize_by_batch", "init", "smooth")
+#: Values of run settings added later, for states written before them.
+RUN_DEFAULTS = {"init": None, "smooth": 0.0}
 TRAIN_COLUMNS = ["kind", "step", "epoch", "batch", "loss", "recon", "recon_mm", "bt",
                  "bt_skel_k", "bt_skel_l", "bt_soft_m", "bt_soft_n", "samples_per_s",
-                 "val_mae_mm", "val_wrap_mae_mm", "val_skin_mae_mm", "time"]
+                 "val_mae_mm", "val_wrap_mae_mm", "val_skin_mae_mm", "time", "smooth"]
 
 
 @dataclass(frozen=True)
@@ -77,6 +83,12 @@ class TrainConfig:
     normalize_by_batch: bool = False
     log_every: int = 1
     quiet: bool = False
+    #: warm start: a model checkpoint whose weights *and* normalisation statistics start the
+    #: run (fine-tuning, e.g. a shipped model on a new population); the run then behaves as
+    #: that model at step 0. Runs record its tensor checksum (``run["init"]``), not its path.
+    init: str | None = None
+    #: weight of the smoothness term L_S (:func:`smoothness_loss`; 0: the paper's loss)
+    smooth: float = 0.0
 
     def resolved(self) -> "TrainConfig":
         """The config with the paper's values filled in; every setting checked (one line)."""
@@ -94,7 +106,44 @@ class TrainConfig:
             v = getattr(out, name)
             if not (np.isfinite(v) and v > 0):
                 raise InvalidInputError(f"{name} must be a positive number, got {v}")
+        if not (np.isfinite(out.smooth) and out.smooth >= 0):
+            raise InvalidInputError(f"smooth must be 0 or a positive number, got {out.smooth}")
+        if out.init is not None and not Path(out.init).is_file():
+            raise InvalidInputError(f"--init {out.init}: no such checkpoint file")
         return out
+
+
+# --------------------------------------------------------------------------------------------
+# smoothness
+
+
+def layers_laplacian(template) -> torch.Tensor:
+    """(37143, 37143) sparse COO float32 uniform Laplacian of a sample's two layers (wrap,
+    then skin; block diagonal): row v is the mean of v's neighbours minus v."""
+    import scipy.sparse as sp
+
+    from ..mesh.geometry import uniform_laplacian
+
+    def build():
+        lap = sp.block_diag([uniform_laplacian(template.wrap_faces, template.n_wrap),
+                             uniform_laplacian(template.skin_faces, template.n_skin)]).tocoo()
+        idx = torch.from_numpy(np.vstack([lap.row, lap.col]).astype(np.int64))
+        return torch.sparse_coo_tensor(idx, torch.from_numpy(lap.data.astype(np.float32)),
+                                       lap.shape, check_invariants=True).coalesce()
+
+    return template.derived(("train", "layers_laplacian"), build)
+
+
+def smoothness_loss(recon: torch.Tensor, target: torch.Tensor, lap: torch.Tensor,
+                    scale: torch.Tensor) -> torch.Tensor:
+    """L_S: mean |L x' - L x| over coordinates of (B, N, 3) decodes ``recon`` and inputs
+    ``target`` (m), divided by ``scale`` (the model's mean input std, so L_S is in the units
+    of the normalised L_R). The uniform Laplacian L amplifies high spatial frequencies, so
+    L_S weighs the lumpy part of the error (the decodes' high-frequency noise) far above
+    smooth offsets, without pulling the bodies' own detail (breasts, folds) flat."""
+    b, n, _ = recon.shape
+    flat = (recon - target).permute(1, 0, 2).reshape(n, b * 3)
+    return torch.sparse.mm(lap, flat).abs().mean() / scale
 
 
 # --------------------------------------------------------------------------------------------
@@ -246,10 +295,16 @@ def train(config: TrainConfig, population, template, out_dir, *, command=None,
                   or default_steps(n_train, cfg.quads_per_batch, world))
     run = {k: getattr(cfg, k) for k in RUN_KEYS}
     run["world_size"] = world
+    init = ckpt.load_checkpoint(cfg.init, template) if cfg.init else None
+    if init is not None:
+        if init.sex != cfg.sex:
+            raise InvalidInputError(f"--init {cfg.init}: a {init.sex} model, the run is {cfg.sex}")
+        run["init"] = init.meta.get("sha256")   # the weights, wherever the file lives
     state_path = out / "state.safetensors"
     _barrier(world)
     if state_path.is_file():  # refuse before any work when the folder holds another run
         old = ckpt.read_meta(state_path).get("train", {}).get("run", {})
+        old = {**RUN_DEFAULTS, **old}
         diff = {k: (old.get(k), run[k]) for k in run if old.get(k) != run[k]}
         if diff:
             raise InvalidInputError(f"{out}: holds a run with other settings "
@@ -262,6 +317,11 @@ def train(config: TrainConfig, population, template, out_dir, *, command=None,
     g = ds.gen
     model.set_statistics(g.samples.mean(0), g.samples.std(0), g.measurements.mean(0),
                          g.measurements.std(0))
+    if init is not None:   # before any state: a resumed run overwrites these with its own
+        if init.model.hierarchy_key != model.hierarchy_key:
+            raise InvalidInputError(f"--init {cfg.init}: another mesh hierarchy")
+        model.load_state_dict(init.model.state_dict())
+        del init
     model.to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     counters = {"epoch": 0, "batch": 0, "step": 0, "metrics_rows": 0, "best_val": None}
@@ -296,6 +356,7 @@ def train(config: TrainConfig, population, template, out_dir, *, command=None,
                 else {"broadcast_buffers": False})
         net = DDP(model, device_ids=[device.index] if device.type == "cuda" else None, **sync)
     val = _val_arrays(population, template) if main else None
+    lap = layers_laplacian(template).to(device) if cfg.smooth > 0 else None
 
     def save_state():
         if main:
@@ -319,6 +380,9 @@ def train(config: TrainConfig, population, template, out_dir, *, command=None,
             terms = quadruplet_loss(recon, x, zs, zt, beta=cfg.beta, lam=cfg.lam,
                                     normalize_by_batch=cfg.normalize_by_batch,
                                     x_std=model.x_std)
+            if lap is not None:
+                terms["smooth"] = smoothness_loss(recon, x, lap, model.x_std.mean())
+                terms["total"] = terms["total"] + cfg.smooth * terms["smooth"]
             opt.zero_grad(set_to_none=True)
             terms["total"].backward()
             opt.step()
@@ -333,11 +397,15 @@ def train(config: TrainConfig, population, template, out_dir, *, command=None,
                    "time": round(time.time() - t_start, 3)}
             row.update({f"bt_{k}": float(terms[f"bt_{k}"])
                         for k in ("skel_k", "skel_l", "soft_m", "soft_n")})
+            if "smooth" in terms:
+                row["smooth"] = float(terms["smooth"].detach())
             log.append(row)
             if counters["step"] % cfg.log_every == 0:
                 say(f"epoch {epoch} batch {batch['step'] + 1}/{ds.steps} step {counters['step']}"
                     f"  loss {row['loss']:.4f}  L_R {row['recon']:.4f} ({row['recon_mm']:.2f} mm)"
-                    f"  L_Q {row['bt']:.3f}  {row['samples_per_s']:.1f} samples/s")
+                    f"  L_Q {row['bt']:.3f}" + (f"  L_S {row['smooth']:.4f}" if "smooth" in row
+                                                 else "") +
+                    f"  {row['samples_per_s']:.1f} samples/s")
             if not np.isfinite(row["loss"]):
                 raise TailorMeError(f"training diverged at step {counters['step']} "
                                     f"(loss {row['loss']}); lower the learning rate")
