@@ -156,7 +156,7 @@ def test_measure_prints_table_and_json(tmp_path, template, mean):
 
 def test_wrong_vertex_count_is_one_line_exit_2(tmp_path, template, mean):
     bad = write_mesh(tmp_path / "bad.off", mean.skin[:-1], np.zeros((0, 3), dtype=int))
-    res = run("measure", bad, "--json", tmp_path / "m.json")
+    res = run("measure", bad, "--json", tmp_path / "m.json", "--no-register")
     one_line_error(res, "bad.off", "23751", "23752")
     assert not (tmp_path / "m.json").exists()
 
@@ -322,7 +322,7 @@ def test_quality_gate_exit_3_unless_allowed(tmp_path, template, scan_file):
 def test_fit_and_edit_bad_inputs_exit_2_and_write_nothing(tmp_path, template, mean, scan_file):
     out = tmp_path / "o"
     short = write_mesh(tmp_path / "short.off", mean.skin[:-2], np.zeros((0, 3), dtype=int))
-    one_line_error(run("fit", short, "-o", out), "23750", "23752")
+    one_line_error(run("fit", short, "-o", out, "--no-register"), "23750", "23752")
     nan = mean.skin.copy()
     nan[3] = np.nan
     one_line_error(run("fit", write_mesh(tmp_path / "nan.ply", nan, template.skin_faces),

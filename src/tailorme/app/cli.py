@@ -29,9 +29,9 @@ import typer
 
 from ..core.sex import Sex
 from ..errors import InvalidInputError
-from . import cli_learn, runner
+from . import cli_learn, cli_register, runner
 from .view import view_cmd
-from .options import (ALLOW_POOR, COLL, DEVICE, FORMAT, JSON, METHOD, MODEL, SEX,
+from .options import (ALLOW_POOR, COLL, DEVICE, FORMAT, JSON, METHOD, MODEL, NO_REGISTER, SEX,
                       Progress, check_choice, check_device, check_disk, check_format,
                       check_output_dir, check_output_file, check_range)
 
@@ -53,8 +53,11 @@ STAGES = {"fit": "fitting", "edit": "editing", "post": "post-processing",
 # shared steps
 
 
-def _load_scan(path: Path, template) -> tuple:
-    """(skin (23752, 3) m, report dict) of a scan: checked and aligned to the model frame."""
+def _load_scan(path: Path, template, sex: Sex | None = None, register: bool = False) -> tuple:
+    """(skin (23752, 3) m, report dict) of a scan: checked and aligned to the model frame;
+    with ``sex`` and ``register``, a scan not in template topology is registered first."""
+    if sex is not None:
+        return cli_register.load_input(path, template, sex.value, register)
     from ..core.meshio import load_scan
 
     scan = load_scan(path, template)
@@ -175,10 +178,12 @@ def demo(out: Path = typer.Option(Path("tailorme-demo"), "-o", "--out", help="ou
 
 
 @app.command("measure")
-def measure_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology"),
+def measure_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology, or "
+                                             "any scan (registered first)"),
                 wrap: Optional[Path] = typer.Option(None, "--wrap",
                                                     help="skeleton wrap (cut or full)"),
-                json_path: Optional[Path] = JSON):
+                json_path: Optional[Path] = JSON, sex: Sex = SEX,
+                no_register: bool = NO_REGISTER):
     """Print the seven TailorMe measurements (girths from the skin, lengths from the wrap)."""
     import numpy as np
 
@@ -189,7 +194,7 @@ def measure_cmd(skin: Path = typer.Argument(..., help="skin mesh in template top
 
     check_output_file(json_path)
     template = load_template()
-    s, report = _load_scan(skin, template)
+    s, report = _load_scan(skin, template, sex, not no_register)
     values = {}
     if wrap is not None:  # into the frame the skin was aligned to
         t = np.asarray(report.get("transform", np.eye(4)), dtype=np.float64)
@@ -203,19 +208,21 @@ def measure_cmd(skin: Path = typer.Argument(..., help="skin mesh in template top
 
 
 @app.command("fit")
-def fit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology (metres)"),
+def fit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology (metres), "
+                                        "or any scan (registered first)"),
             out: Path = typer.Option(..., "-o", "--out", help="output folder"),
             sex: Sex = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
             fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
-            collisions: str = COLL, allow_poor: bool = ALLOW_POOR):
+            collisions: str = COLL, allow_poor: bool = ALLOW_POOR,
+            no_register: bool = NO_REGISTER):
     """Fit the model to a skin: its skeleton wrap, bones and measurements."""
     from ..core.measure import format_table
     from ..core.template import load_template
 
     t0 = time.perf_counter()
     _check_common(out, fmt, json_path, method, collisions, device)
-    scan, report = _load_scan(skin, load_template())
     card = _card(model, sex)
+    scan, report = _load_scan(skin, load_template(), sex, not no_register)
     with Progress() as prog:
         prog.stage("loading the model")
         pipe = _pipeline(card, device, method, collisions)
@@ -247,7 +254,8 @@ def _pairs(items: list[str], flag: str, key=str, form: str = "NAME=VALUE") -> di
 
 
 @app.command("edit")
-def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology (metres)"),
+def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology (metres), "
+                                         "or any scan (registered first)"),
              out: Path = typer.Option(..., "-o", "--out", help="output folder"),
              torso_length: Optional[float] = typer.Option(None, "--torso-length", help=_MEAS_HELP),
              arm_length: Optional[float] = typer.Option(None, "--arm-length", help=_MEAS_HELP),
@@ -266,7 +274,8 @@ def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolo
                                         "edits to their body region"),
              sex: Sex = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
              fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
-             collisions: str = COLL, allow_poor: bool = ALLOW_POOR):
+             collisions: str = COLL, allow_poor: bool = ALLOW_POOR,
+             no_register: bool = NO_REGISTER):
     """Fit a skin, change measurements locally (delta manipulation), post-process, export."""
     from ..core.measure import format_table
     from ..core.template import load_template
@@ -285,7 +294,7 @@ def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolo
                                 "--latent")
     card = _card(model, sex)
     card.check_request(request)
-    scan, report = _load_scan(skin, load_template())
+    scan, report = _load_scan(skin, load_template(), sex, not no_register)
     with Progress() as prog:
         prog.stage("loading the model")
         pipe = _pipeline(card, device, method, collisions, edit=EditConfig(hold=hold,
@@ -389,6 +398,7 @@ def sample_cmd(out: Path = typer.Option(..., "-o", "--out", help="output folder"
 
 
 cli_learn.register(app)
+cli_register.register(app)  # tailorme register (app/cli_register.py)
 app.command("view")(view_cmd)  # tailorme view (app/view.py; viser is imported when it runs)
 
 

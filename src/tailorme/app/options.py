@@ -33,6 +33,8 @@ METHOD = typer.Option("fast", "--method", help="fast (encoder start + refinement
 COLL = typer.Option("paper", "--collisions", help="collision resolve: paper or viewer")
 ALLOW_POOR = typer.Option(False, "--allow-poor-fit",
                           help="exit 0 even when the quality gate fails (the warning stays)")
+NO_REGISTER = typer.Option(False, "--no-register", help="refuse a scan that is not in the "
+                           "template's topology instead of registering it first")
 
 
 

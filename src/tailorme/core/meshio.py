@@ -57,6 +57,21 @@ def _load(path: str | os.PathLike, what: str) -> tuple[Path, np.ndarray, np.ndar
     return path, v, mesh.faces
 
 
+def in_template_topology(vertices: np.ndarray, faces: np.ndarray, template: Template) -> bool:
+    """Whether a mesh (or a face-less cloud) has the template skin's vertex count and, if it has
+    faces, the template's triangles: such files are loaded as they are (:func:`load_scan`),
+    anything else needs registering first (:mod:`tailorme.register`)."""
+    if len(vertices) != N_SKIN:
+        return False
+    return len(faces) == 0 or _same_faces(np.asarray(faces), template.skin_faces)
+
+
+def read_scan_file(path: str | os.PathLike) -> tuple[Path, np.ndarray, np.ndarray]:
+    """(path, vertices (n, 3), faces (m, 3)) of any mesh or point cloud file, NaNs refused,
+    with one line for every problem."""
+    return _load(path, "scan")
+
+
 def _skin_vertices(path, template: Template, check_faces: bool) -> tuple[Path, np.ndarray]:
     path, v, f = _load(path, "skin")
     if len(v) != N_SKIN:

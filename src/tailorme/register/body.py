@@ -1,0 +1,553 @@
+"""The posable body of scan registration: Anny (PyPI ``anny``) fitted to a scan in its own
+standing pose, by shape (phenotypes) and pose (rotations of the bones of :data:`JOINTS`).
+
+The fit minimises robust closest-point losses both ways (Geman-McClure, point-to-plane with a
+small point-to-point part), with pairs farther than three robust scales or with disagreeing
+normals dropped, so that holes (where the body has no scan surface), clutter and noise do not
+pull it. For speed the loop does not run Anny's whole forward pass: the rest shape (vertices
+and bone poses) is linearised in the phenotypes by one batched finite difference per round,
+Anny's own forward kinematics (:meth:`anny.Anny.get_bone_transforms`) poses the bones, and
+linear blend skinning with Anny's weights is done here in torch. Rotations are world-frame
+rotation vectors about each bone's head, in the frame of the model's standing pose (the
+template's, ``Correspondence.pose``), conjugated into Anny's ``local-ref`` deltas as
+:mod:`tailorme.population.pose` does; their angles are the pose difference that
+:func:`unpose_matrices` removes.
+
+Frames: the fit works in the canonical scan frame (template orientation: +y up, facing +z).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from ..core.template import Template
+from ..mesh.geometry import vertex_normals
+from ..population.correspondence import (N_ANNY, anny_model, anny_to_template, correspondence,
+                                         posed, reference_phenotype)
+from ..population.pose import pose_rig
+
+#: Joint group -> Anny bones whose rotation the fit adjusts (both sides where named .L/.R).
+JOINTS = {
+    "spine": ("spine05", "spine04", "spine03", "spine02", "spine01"), "neck": ("neck01",), "head": ("head",),
+    "shoulder_l": ("clavicle.L",), "arm_l": ("upperarm01.L",), "forearm_twist_l": ("lowerarm02.L",),
+    "elbow_l": ("lowerarm01.L",), "wrist_l": ("wrist.L",),
+    "shoulder_r": ("clavicle.R",), "arm_r": ("upperarm01.R",), "forearm_twist_r": ("lowerarm02.R",),
+    "elbow_r": ("lowerarm01.R",), "wrist_r": ("wrist.R",),
+    "hip_l": ("upperleg01.L",), "knee_l": ("lowerleg01.L",), "ankle_l": ("foot.L",),
+    "hip_r": ("upperleg01.R",), "knee_r": ("lowerleg01.R",), "ankle_r": ("foot.R",),
+}
+#: Phenotypes the fit adjusts, and their bounds.
+PHENOTYPES = ("gender", "age", "muscle", "weight", "height", "proportions")
+BOUNDS = {"age": (0.65, 1.0)}
+#: Prior weights: pose (per rad^2, per bone; twist and wrist stiffer), phenotypes (per unit^2).
+POSE_PRIOR = 2e-7
+STIFF = {"lowerarm02": 4.0, "wrist": 2.0, "spine": 2.0, "neck": 2.0, "head": 1.0, "foot": 2.0}
+PHEN_PRIOR = {"gender": 3e-7, "age": 3e-7}
+#: Prior weight of a local change, per (value / population sd)^2.
+LOCAL_PRIOR = 2e-8
+#: (robust scale m, Gauss-Newton steps, local changes free) of the fit's rounds; the shape
+#: is re-linearised at the start of each.
+ROUNDS = ((0.10, 3, False), (0.05, 3, False), (0.02, 3, True), (0.01, 2, True),
+          (0.006, 2, True))
+#: Scan points (at most, about) of the grids over facing, build and arm pose.
+GRID_POINTS = 4000
+#: Values of weight, muscle and proportions tried (all combinations) before the fit.
+SHAPE_GRID = (0.2, 0.5, 0.8)
+#: Arm abduction and elbow flexion (degrees from the standing pose) tried before the fit.
+ARM_GRID = (-35.0, -25.0, -15.0, -5.0, 5.0, 15.0, 30.0, 45.0)
+ELBOW_GRID = (-10.0, 0.0, 12.0, 24.0, 36.0, 50.0)
+#: Largest change per Gauss-Newton step: rotation (rad), translation (m), phenotype, local
+#: change (each parameter; the whole step is scaled down to the tightest).
+MAX_STEP = (0.12, 0.03, 0.08, 0.15)
+DEBUG: tuple = ()
+#: Floor contact: body points within FLOOR_BAND (m) of its lowest pair with the floor, each at
+#: FLOOR_WEIGHT times the weight of a scan pair.
+FLOOR_BAND, FLOOR_WEIGHT = 0.004, 5.0
+#: Weight of the point-to-point part of a closest-point residual (the rest is point-to-plane).
+POINT_WEIGHT = 0.2
+
+
+class _Param(NamedTuple):
+    labels: tuple          # the Anny labels it sets (a left/right pair shares one value)
+    sd: float | None       # population spread of a local change (None: a phenotype)
+    bounds: tuple
+
+
+def rotvec_matrix(rv: torch.Tensor) -> torch.Tensor:
+    """(..., 3) rotation vectors -> (..., 3, 3) rotation matrices."""
+    import roma
+
+    return roma.rotvec_to_rotmat(rv)
+
+
+@dataclass(frozen=True)
+class BodyFit:
+    """A fitted posable body.
+
+    ``shape`` (:attr:`PosableBody.params` name -> value); ``rotvecs`` (k, 3) world rotation vectors of
+    :attr:`PosableBody.bones` (rad, Anny frame); ``rotation`` (3, 3), ``translation`` (3,):
+    canonical = anny_to_template(anny) @ rotation.T + translation; ``vertices`` (13718, 3)
+    the fitted body, ``standing`` (13718, 3) the same body in the standing pose, both in
+    Anny's frame at Anny's place; ``pose`` / ``standing_pose`` (1, 104, 4, 4) Anny deltas
+    and ``transforms`` / ``standing_transforms`` (104, 4, 4) their skinning transforms;
+    ``report`` (JSON-ready)."""
+
+    shape: dict
+    rotvecs: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    vertices: np.ndarray
+    standing: np.ndarray
+    pose: torch.Tensor
+    standing_pose: torch.Tensor
+    transforms: torch.Tensor
+    standing_transforms: torch.Tensor
+    report: dict = field(default_factory=dict)
+
+    def canonical(self, anny_points: np.ndarray) -> np.ndarray:
+        """Anny-frame points (..., 3) of the fitted body -> canonical scan frame."""
+        return anny_to_template(np.asarray(anny_points)) @ self.rotation.T + self.translation
+
+
+class PosableBody:
+    """Anny with the standing pose of ``sex``, the bones of :data:`JOINTS` and the shape
+    parameters :data:`PHENOTYPES` plus (``local``) the population's local changes
+    (:data:`tailorme.population.anny.SKELETAL_CHANGES` and ``SOFT_CHANGES``, left and right
+    tied), each with the population's spread as its prior.
+
+    ``cover`` (k,) Anny vertices the template maps onto (the skin; eyes, teeth and the mouth
+    cavity, which scans do not see, are left out); ``fit_ids`` (f,) one cover vertex per
+    2 cm cell, the vertices the fit's losses use."""
+
+    def __init__(self, template: Template, sex: str, local: bool = True):
+        from ..population.anny import SKELETAL_CHANGES, SOFT_CHANGES, anny_local_changes
+        from .frontend import voxel_pick
+
+        self.sex = sex
+        self.model = anny_model(local_changes="default" if local else "none")
+        self.corr = correspondence(template, sex)
+        self.rig = pose_rig(template, sex, self.model)
+        m = self.model
+        self.faces = m.faces.cpu().numpy().astype(np.int64)
+        self.weights = m.vertex_bone_weights.float()
+        self.indices = m.vertex_bone_indices.long()
+        n = len(self.weights)
+        dense = torch.zeros(n, m.bone_count)  # LBS as one dense product: fast both ways
+        dense.scatter_add_(1, self.indices, self.weights)
+        self.dense_weights = dense
+        labels = list(m.bone_labels)
+        self.group_of, bones = [], []
+        for g, names in JOINTS.items():
+            for b in names:
+                bones.append(labels.index(b))
+                self.group_of.append(g)
+        self.bones = np.array(bones)
+        self.stiffness = torch.tensor([next((v for k, v in STIFF.items()
+                                             if labels[b].startswith(k)), 1.0) for b in bones])
+        parents = [self.rig.parents[b] for b in bones]
+        gp = np.stack([self.rig.chain[p] if p >= 0 else np.eye(3) for p in parents])
+        self.gp = torch.from_numpy(gp).float()                    # (k, 3, 3)
+        self.base = self.corr.pose_tensor(1).clone()              # (1, 104, 4, 4)
+        self.cover = np.unique(self.faces[np.unique(self.corr.face_ids)])
+        # shape parameters: name -> (Anny labels it drives, prior sd, bounds)
+        self.params = {k: _Param((k,), None, BOUNDS.get(k, (0.0, 1.0))) for k in PHENOTYPES}
+        if local:
+            for k, sd in {**SKELETAL_CHANGES, **SOFT_CHANGES}.items():
+                self.params[k] = _Param(tuple(anny_local_changes({k: 0})), sd, (-1.0, 1.0))
+        self.local = [k for k, p in self.params.items() if p.sd is not None]
+        ref = self.rest({**self.corr.phenotype, **{k: 0.0 for k in self.local}})[0]
+        pts = anny_to_template(ref[self.cover].double().numpy())
+        self.fit_ids = self.cover[voxel_pick(pts, 0.02)]
+
+    # shape -----------------------------------------------------------------------------------
+    def anny_values(self, shape: dict) -> dict:
+        """Anny's phenotypes and local changes (label -> value) of ``shape``."""
+        out = {k: shape[k] for k in PHENOTYPES}
+        for k in self.local:
+            out.update({lb: shape[k] for lb in self.params[k].labels})
+        return out
+
+    def _call(self, rows: list[dict], pose=None):
+        vals = [self.anny_values(r) for r in rows]
+        phen = {k: [v[k] for v in vals] for k in PHENOTYPES}
+        local = {k: [v[k] for v in vals] for k in vals[0] if k not in PHENOTYPES}
+        with torch.no_grad():
+            return posed(self.model, phen, pose, local or None, batch=len(rows), outputs=True)
+
+    def rest(self, shape: dict):
+        """Rest vertices (n, 3) and bone poses (104, 4, 4) (float32) of ``shape``."""
+        out = self._call([shape])
+        return out["rest_vertices"][0].float(), out["rest_bone_poses"][0].float()
+
+    def local_tables(self, shape: dict, step: float = 0.05):
+        """Per local change, the rest vertices' and bone poses' change per unit on its
+        increase side and per unit on its decrease side ((2, L, n, 3), (2, L, 104, 4, 4)), at
+        the phenotypes of ``shape``. Anny blends one target per side, so a local change is
+        linear on each side; for the vertices the targets do not depend on the phenotypes
+        (measured: 1e-6 m), and the bones follow the vertices through Anny's regressors."""
+        if not self.local:
+            return torch.zeros(2, 0, N_ANNY, 3), torch.zeros(2, 0, 104, 4, 4)
+        base = {k: (0.0 if k in self.local else shape[k]) for k in self.params}
+        rows = [base] + [dict(base, **{k: sgn * step}) for sgn in (1, -1) for k in self.local]
+        out = self._call(rows)
+        v, bp = out["rest_vertices"].float(), out["rest_bone_poses"].float()
+        L = len(self.local)
+        return (((v[1:] - v[:1]) / step).reshape(2, L, -1, 3),
+                ((bp[1:] - bp[:1]) / step).reshape(2, L, 104, 4, 4))
+
+    def linearise(self, shape: dict, step: float = 0.01):
+        """Rest vertices (n, 3) and bone poses (104, 4, 4) at ``shape`` and their one-sided
+        finite differences per unit of each phenotype ((6, n, 3), (6, 104, 4, 4))."""
+        base = dict(shape)
+        rows, steps = [base], []
+        for k in PHENOTYPES:
+            h = step if base[k] + step <= self.params[k].bounds[1] else -step
+            rows.append(dict(base, **{k: base[k] + h}))
+            steps.append(h)
+        out = self._call(rows)
+        v, bp = out["rest_vertices"].float(), out["rest_bone_poses"].float()
+        h = torch.tensor(steps)[:, None, None]
+        return v[0], (v[1:] - v[:1]) / h, bp[0], (bp[1:] - bp[:1]) / h[..., None]
+
+    def pose_tensor(self, rotvecs: torch.Tensor) -> torch.Tensor:
+        """(B, 104, 4, 4) Anny deltas: the standing pose with world rotations ``rotvecs``
+        ((k, 3) or (B, k, 3)) about the heads of :attr:`bones` (descendants follow)."""
+        rv = rotvecs.reshape(-1, len(self.bones), 3)
+        R = self.gp.transpose(1, 2) @ rotvec_matrix(rv.reshape(-1, 3)).reshape(rv.shape + (3,)) \
+            @ self.gp
+        P = self.base.repeat(len(rv), 1, 1, 1)
+        P[:, self.bones, :3, :3] = R @ self.base[0, self.bones, :3, :3]
+        return P
+
+    def batch(self, RV: torch.Tensor, v: torch.Tensor, bp: torch.Tensor, ids: np.ndarray):
+        """Posed vertices (B, n, 3) of the vertices ``ids`` for B sets of rotation vectors
+        ``RV`` (B, k, 3), rest vertices ``v`` ((B,) n, 3) and rest bone poses ``bp``
+        ((B,) 104, 4, 4), by Anny's kinematics and one skinning product."""
+        bp = bp.expand(len(RV), -1, -1, -1) if bp.dim() == 3 else bp
+        T, _ = self.model.get_bone_transforms(self.pose_tensor(RV), bp)
+        W = self.dense_weights[torch.from_numpy(ids)]
+        A = (W @ T[:, :, :3, :].permute(1, 0, 2, 3).reshape(T.shape[1], -1)).reshape(
+            len(ids), len(T), 3, 4).transpose(0, 1)
+        v = v.expand(len(RV), -1, -1) if v.dim() == 2 else v
+        return torch.einsum("bnij,bnj->bni", A[..., :3], v) + A[..., 3]
+
+    def jacobian(self, rv: torch.Tensor, lin, dp: torch.Tensor, ids: np.ndarray,
+                 h: float = 1e-3):
+        """Posed vertices ``ids`` (n, 3) (Anny frame) and their Jacobian (P, n, 3) with
+        respect to the rotation vectors ``rv`` (k, 3, flattened) and the shape offsets ``dp``
+        (m,) about the linearisation ``lin`` (:meth:`linearise` restricted to ``ids``), by one
+        batched forward difference through Anny's kinematics and the skinning."""
+        v0, dV, bp0, dP = lin
+        k, m = rv.numel(), len(dp)
+        eye = torch.eye(k + m) * h
+        RV = rv.reshape(1, -1) + torch.cat([torch.zeros(1, k), eye[:k, :k], torch.zeros(m, k)])
+        DP = dp[None] + torch.cat([torch.zeros(1, m), torch.zeros(k, m), eye[k:, k:]])
+        V = self.batch(RV.reshape(len(RV), -1, 3), v0 + torch.einsum("bk,knj->bnj", DP, dV),
+                       bp0 + torch.einsum("bk,kxij->bxij", DP, dP), ids)
+        return V[0], (V[1:] - V[:1]) / h
+
+    def arm_axes(self, side: str) -> tuple[np.ndarray, np.ndarray]:
+        """World axes (Anny frame) of arm abduction (+ raises) and elbow flexion (+ flexes)
+        of side ``"l"``/``"r"`` in the standing pose (as :mod:`tailorme.population.pose`)."""
+        s = side.upper()
+        h, ix = self.rig.heads, self.rig.index
+        ua = h[ix[f"lowerarm01.{s}"]] - h[ix[f"upperarm01.{s}"]]
+        fa = h[ix[f"wrist.{s}"]] - h[ix[f"lowerarm01.{s}"]]
+        ab, el = np.cross(ua, [0.0, 0, 1]), np.cross(ua, fa)
+        return ab / np.linalg.norm(ab), el / np.linalg.norm(el)
+
+    def skin(self, rest_v: torch.Tensor, rest_bp: torch.Tensor, pose: torch.Tensor,
+             ids: np.ndarray | None = None):
+        """Linear blend skinning with Anny's weights of the rest vertices ``rest_v`` (n, 3)
+        (or of the vertices ``ids``, ``rest_v`` then (len(ids), 3)): posed vertices (Anny
+        frame), their (n, 3, 3) blended rotations and the (104, 4, 4) bone transforms."""
+        T, _ = self.model.get_bone_transforms(pose, rest_bp[None])
+        T = T[0]
+        W = self.dense_weights if ids is None else self.dense_weights[ids]
+        A = (W @ T[:, :3, :].reshape(len(T), 12)).reshape(-1, 3, 4)
+        return torch.einsum("nij,nj->ni", A[:, :, :3], rest_v) + A[:, :, 3], A[:, :, :3], T
+
+    def exact(self, shape: dict, pose: torch.Tensor):
+        """Anny's own forward pass: (vertices (n, 3) float64, bone transforms (104, 4, 4))."""
+        out = self._call([shape], pose)
+        with torch.no_grad():
+            T, _ = self.model.get_bone_transforms(pose, out["rest_bone_poses"])
+        return out["vertices"][0].double().numpy(), T[0].double()
+
+
+def posable_body(template: Template, sex: str) -> PosableBody:
+    """The :class:`PosableBody` of ``sex`` (kept in ``template.derived``)."""
+    return template.derived(("register_body", sex), lambda: PosableBody(template, sex))
+
+
+# --------------------------------------------------------------------------------------------
+# losses
+
+
+def _normal_equations(X: np.ndarray, Jx: np.ndarray, N: np.ndarray, scan: "_Scan",
+                      sigma: float, floor: bool = False):
+    """Gauss-Newton normal equations (H (P+6, P+6), g (P+6,), robust cost) of the closest-point
+    pairs both ways between body points X (n, 3) with unit normals N (n, 3) and the scan, for
+    the unknowns (rigid rotation (3) about the centroid, translation (3), then the P columns of
+    ``Jx`` (P, n, 3)). Residuals: point-to-plane along the target normal plus
+    :data:`POINT_WEIGHT` point-to-point; iteratively reweighted Geman-McClure at scale
+    ``sigma``; pairs beyond 3 sigma or with normals more than 60 degrees apart dropped (sign
+    ignored where the scan's normals are not oriented). With ``floor`` the body's lowest
+    points (within :data:`FLOOR_BAND` of its lowest) also pair with the floor plane y = 0, at
+    :data:`FLOOR_WEIGHT` times a scan pair's weight: where the soles are cut off with the
+    floor, the floor still fixes the length of the legs."""
+    d1, j1 = scan.tree.query(X)
+    d2, j2 = cKDTree(X).query(scan.p)
+    # pairs: (body vertex, scan point, normal of the target side, normal of the source side)
+    bi = np.r_[np.arange(len(X)), j2]
+    sj = np.r_[j1, np.arange(len(scan.p))]
+    nt = np.r_[scan.n[j1], N[j2]]
+    ns = np.r_[N, scan.n]
+    c = np.einsum("ij,ij->i", nt, ns)
+    ok = (np.r_[d1, d2] < 3 * sigma) & ((np.abs(c) if not scan.oriented else c) > 0.5)
+    bi, sj, nt = bi[ok], sj[ok], nt[ok]
+    d = X[bi] - scan.p[sj]
+    mult = np.ones(len(bi))
+    if floor:
+        low = np.flatnonzero(X[:, 1] < X[:, 1].min() + FLOOR_BAND)
+        bi = np.r_[bi, low]
+        d = np.r_[d, np.c_[np.zeros(len(low)), X[low, 1], np.zeros(len(low))]]
+        nt = np.r_[nt, np.tile([0.0, 1.0, 0.0], (len(low), 1))]
+        mult = np.r_[mult, np.full(len(low), FLOOR_WEIGHT)]
+    plane = np.einsum("ij,ij->i", d, nt)
+    r2 = plane ** 2 + POINT_WEIGHT * (d ** 2).sum(1)
+    w = sigma ** 4 / (r2 + sigma ** 2) ** 2                       # IRLS weight of GM
+    cost = float((sigma ** 2 * r2 / (r2 + sigma ** 2)).mean()) if len(r2) else 0.0
+    w = mult * w / max(len(w), 1)
+    # per body vertex: M_i = sum_pairs w (n n^T + beta I), b_i = M-weighted residual sum
+    n = len(X)
+    outer = w[:, None, None] * (nt[:, :, None] * nt[:, None, :] + POINT_WEIGHT * np.eye(3))
+    M = np.zeros((n, 3, 3))
+    np.add.at(M, bi, outer)
+    b = np.zeros((n, 3))
+    np.add.at(b, bi, np.einsum("pij,pj->pi", outer, d))
+    used = np.flatnonzero(M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2] > 0)
+    q = X[used] - X.mean(0)
+    Jp = np.empty((len(used), 3, 6 + len(Jx)))
+    Jp[:, :, :3] = -skew(q)                                      # d(x)/d(dw) = -[q]x
+    Jp[:, :, 3:6] = np.eye(3)
+    Jp[:, :, 6:] = Jx[:, used].transpose(1, 2, 0)
+    K = M[used] @ Jp
+    P = Jp.shape[2]
+    H = Jp.reshape(-1, P).T @ K.reshape(-1, P)
+    g = Jp.reshape(-1, P).T @ b[used].reshape(-1)
+    return H, g, cost
+
+
+def skew(q: np.ndarray) -> np.ndarray:
+    """(n, 3) -> (n, 3, 3) cross-product matrices [q]x."""
+    z = np.zeros(len(q))
+    return np.stack([np.stack([z, -q[:, 2], q[:, 1]], -1), np.stack([q[:, 2], z, -q[:, 0]], -1),
+                     np.stack([-q[:, 1], q[:, 0], z], -1)], 1)
+
+
+class _Scan:
+    def __init__(self, points, normals, oriented):
+        self.p, self.n, self.oriented = points, normals, oriented
+        self.tree = cKDTree(points)
+
+
+def _chamfer(X: np.ndarray, scan: _Scan, sigma: float = 0.03) -> float:
+    """Symmetric robust chamfer (Geman-McClure, 0..2) of body points X (n, 3) and the scan."""
+    d1 = scan.tree.query(X)[0]
+    d2 = cKDTree(X).query(scan.p)[0]
+    rho = lambda d: (d ** 2 / (d ** 2 + sigma ** 2)).mean()  # noqa: E731
+    return float(rho(d1) + rho(d2))
+
+
+def _rigid_icp(X: np.ndarray, scan: _Scan, iters: int = 15):
+    """Trimmed rigid ICP (both ways, 80 % nearest pairs) of X (n, 3) onto the scan:
+    (R (3, 3), t (3,)) with aligned = X @ R.T + t."""
+    R, t = np.eye(3), np.zeros(3)
+    for _ in range(iters):
+        A = X @ R.T + t
+        d1, j1 = scan.tree.query(A)
+        d2, j2 = cKDTree(A).query(scan.p)
+        a = np.r_[A[d1 <= np.percentile(d1, 80)], A[j2[d2 <= np.percentile(d2, 80)]]]
+        b = np.r_[scan.p[j1[d1 <= np.percentile(d1, 80)]], scan.p[d2 <= np.percentile(d2, 80)]]
+        U, _, Wt = np.linalg.svd((a - a.mean(0)).T @ (b - b.mean(0)))
+        Q = (U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Wt))]) @ Wt).T
+        R, t = Q @ R, Q @ (t - a.mean(0)) + b.mean(0)
+    return R, t
+
+
+def _floor_centre(X: np.ndarray) -> np.ndarray:
+    y = X[:, 1]
+    h = (y - y.min()) / np.ptp(y)
+    mid = X[(h > 0.4) & (h < 0.6)].mean(0)
+    return np.array([mid[0], y.min(), mid[2]])
+
+
+def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriented: bool,
+             height: float, seed: int = 0, rounds=ROUNDS, log=None,
+             floor: bool = False, try_turned: bool = True) -> BodyFit:
+    """Fit the posable body to scan points (k, 3) with normals (k, 3) in the canonical frame
+    (floor or lowest point at y = 0, pelvis over the origin; ``oriented``: whether the
+    normals' signs are known; ``floor``: the body stands on the plane y = 0; ``try_turned``:
+    whether the scan may face -z, decided by the fit); ``height`` of the scan (m) starts the
+    height phenotype. -> :class:`BodyFit`."""
+    t_start = time.perf_counter()
+    scan = _Scan(points, normals, oriented)
+    # the grids before Gauss-Newton compare coarse alternatives: a few thousand points do
+    step = max(1, len(points) // GRID_POINTS)
+    coarse = _Scan(points[::step], normals[::step], oriented)
+    shape = {k: 0.0 for k in body.params}
+    shape.update(reference_phenotype(body.sex, float(np.clip(height, 1.3, 2.1))))
+    rv = torch.zeros(len(body.bones), 3)
+    ids = body.fit_ids
+    rest_v, rest_bp = body.rest(shape)
+    with torch.no_grad():
+        V = body.skin(rest_v[ids], rest_bp, body.pose_tensor(rv), ids)[0]
+    Vt = anny_to_template(V.double().numpy())
+    # facing: the front end's guess or turned around, whichever fits better after rigid ICP
+    best, scores = None, {}
+    for yaw in (0.0, 180.0) if try_turned else (0.0,):
+        c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+        Ry = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+        X = Vt @ Ry.T
+        X = X - _floor_centre(X)
+        R, t = _rigid_icp(X, coarse)
+        scores[yaw] = _chamfer(X @ R.T + t, coarse)
+        if best is None or scores[yaw] < scores[best[0]]:
+            best = (yaw, R @ Ry, R @ (-_floor_centre(Vt @ Ry.T)) + t)
+    yaw0, R0, t0 = best
+    if log:
+        log("facing: " + ", ".join(f"chamfer {v:.3f} turned by {k:.0f} deg"
+                                   for k, v in scores.items()))
+    # build: a coarse grid over weight x muscle x proportions (Anny blends these between
+    # anchor targets, where Gauss-Newton from the average body can settle on the wrong side)
+    if SHAPE_GRID:
+        rows = [dict(shape, weight=w, muscle=m, proportions=q) for w in SHAPE_GRID
+                for m in SHAPE_GRID for q in SHAPE_GRID]
+        out = body._call(rows)
+        with torch.no_grad():
+            V = body.batch(rv.repeat(len(rows), 1, 1), out["rest_vertices"][:, ids].float(),
+                           out["rest_bone_poses"].float(), ids).double().numpy()
+        sc = []
+        for v in V:
+            Xv = anny_to_template(v) @ R0.T
+            sc.append(_chamfer(Xv - _floor_centre(Xv) + _floor_centre(Vt @ R0.T + t0), coarse))
+        shape = rows[int(np.argmin(sc))]
+        rest_v, rest_bp = body.rest(shape)
+        if log:
+            log(f"build: weight {shape['weight']}, muscle {shape['muscle']}, proportions "
+                f"{shape['proportions']} (chamfer {min(sc):.3f})")
+    # arms: a coarse grid over abduction x elbow flexion per side before Gauss-Newton, which
+    # from the standing pose stops at about half of a bent elbow (the hand pairs with the hip)
+    for side in ("l", "r"):
+        ab, el = body.arm_axes(side)
+        ia, ie = body.group_of.index(f"arm_{side}"), body.group_of.index(f"elbow_{side}")
+        grid = np.radians(np.stack(np.meshgrid(ARM_GRID, ELBOW_GRID, indexing="ij"), -1)
+                          ).reshape(-1, 2)
+        RV = rv.repeat(len(grid), 1, 1)
+        RV[:, ia] = torch.from_numpy(grid[:, :1] * ab).float()
+        RV[:, ie] = torch.from_numpy(grid[:, 1:] * el).float()
+        with torch.no_grad():
+            V = body.batch(RV, rest_v[ids], rest_bp, ids).double().numpy()
+        sc = [_chamfer(anny_to_template(v) @ R0.T + t0, coarse) for v in V]
+        rv = RV[int(np.argmin(sc))].clone()
+        if log:
+            log(f"arm {side}: abduction {np.degrees(grid[int(np.argmin(sc))]).round(0)} "
+                f"(chamfer {min(sc):.3f})")
+    R, t = R0, t0
+    n_ph, L = len(PHENOTYPES), len(body.local)
+    sd = np.array([body.params[k].sd for k in body.local])
+    ph_prior = np.array([PHEN_PRIOR.get(k, 0.0) for k in PHENOTYPES])
+    ph_ref = np.array([shape[k] for k in PHENOTYPES])
+    ph_lo = np.array([body.params[k].bounds[0] for k in PHENOTYPES])
+    ph_hi = np.array([body.params[k].bounds[1] for k in PHENOTYPES])
+    stiff = np.repeat(body.stiffness.numpy(), 3) * POSE_PRIOR
+    k3 = len(stiff)
+    trust = np.r_[np.full(3, MAX_STEP[0]), np.full(3, MAX_STEP[1]), np.full(k3, MAX_STEP[0]),
+                  np.full(n_ph, MAX_STEP[2]), np.full(2 * L, MAX_STEP[3])]
+    tables = body.local_tables(shape)
+    tv = (tables[0][:, :, ids].contiguous(), tables[1])
+    c = np.zeros(L)                                        # local changes, signed
+    history = []
+    for sigma, iters, local in rounds:
+        v_ph, dV_ph, bp_ph, dP_ph = body.linearise(shape)
+        n_rest = vertex_normals(v_ph.double().numpy(), body.faces, weighting="area")[ids]
+        v_ph = v_ph[ids]
+        dV = torch.cat([dV_ph[:, ids], tv[0][0], tv[0][1]])   # (6 + 2L, n, 3)
+        dP = torch.cat([dP_ph, tv[1][0], tv[1][1]])
+        p0 = np.array([shape[k] for k in PHENOTYPES])
+        dph = np.zeros(n_ph)
+        cp0, cm0 = np.maximum(c, 0.0), np.maximum(-c, 0.0)   # the linearisation's own
+        for _ in range(iters):
+            cp, cm = np.maximum(c, 0.0), np.maximum(-c, 0.0)
+            coef = torch.from_numpy(np.r_[dph, cp - cp0, cm - cm0]).float()
+            lin = (v_ph + torch.einsum("k,knj->nj", coef, dV),  dV,
+                   bp_ph + torch.einsum("k,kxij->xij", coef, dP), dP)
+            with torch.no_grad():
+                V, J = body.jacobian(rv, lin, torch.zeros(len(coef)), ids)
+                A = body.skin(lin[0], lin[2], body.pose_tensor(rv), ids)[1]
+            X = anny_to_template(V.double().numpy()) @ R.T + t
+            Jx = anny_to_template(J.double().numpy()) @ R.T            # (P, n, 3)
+            N = anny_to_template(np.einsum("nij,nj->ni", A.double().numpy(), n_rest)) @ R.T
+            N /= np.linalg.norm(N, axis=1, keepdims=True)
+            H, g, cost = _normal_equations(X, Jx, N, scan, sigma, floor)
+            # priors: pose (about the standing pose), phenotypes, local changes (per side)
+            reg = np.r_[np.zeros(6), stiff, ph_prior, np.tile(LOCAL_PRIOR / sd ** 2, 2)]
+            off = np.r_[np.zeros(6), rv.numpy().ravel(), p0 + dph - ph_ref, cp, cm]
+            # a local change moves on the side it is on (both sides are open at zero); all
+            # stay put in the first rounds, where they would bend the body to a wrong pose
+            frozen = np.r_[np.zeros(6 + k3 + n_ph, bool), (c < 0) | (not local),
+                           (c > 0) | (not local)]
+            H = H + np.diag(reg + 1e3 * frozen * np.diag(H).max())
+            g = g + reg * off
+            step = np.linalg.solve(H + 1e-3 * np.diag(np.diag(H)) + 1e-9 * np.eye(len(H)), -g)
+            # a trust region: no parameter jumps into another basin in one step
+            step = step / max(1.0, float(np.max(np.abs(step) / trust)))
+            dw, dt = step[:3], step[3:6]
+            ctr = X.mean(0)
+            Q = rotvec_matrix(torch.from_numpy(dw)).numpy()
+            R, t = Q @ R, Q @ (t - ctr) + ctr + dt
+            rv = rv + torch.from_numpy(step[6:6 + k3]).float().reshape(rv.shape)
+            dph = np.clip(dph + step[6 + k3:6 + k3 + n_ph], ph_lo - p0, ph_hi - p0)
+            cp = np.maximum(cp + step[6 + k3 + n_ph:6 + k3 + n_ph + L], 0.0)
+            cm = np.maximum(cm + step[6 + k3 + n_ph + L:], 0.0)
+            c = np.clip(cp - cm, -1.0, 1.0)
+            if log and DEBUG:
+                log(f"  cost {cost:.3e} " + " ".join(
+                    f"{g} {np.degrees(np.linalg.norm(rv[i].numpy())):.1f}"
+                    for i, g in enumerate(body.group_of) if g in DEBUG))
+        shape = {**{k: float(p0[i] + dph[i]) for i, k in enumerate(PHENOTYPES)},
+                 **{k: float(c[i]) for i, k in enumerate(body.local)}}
+        history.append(float(cost))
+        if log:
+            log(f"body fit, robust scale {sigma * 1000:.0f} mm: cost {cost:.3e}")
+    pose = body.pose_tensor(rv.detach())
+    V_fit, T_fit = body.exact(shape, pose)
+    V_st, T_st = body.exact(shape, body.base)
+    rvn = rv.double().numpy()
+    angles = {}
+    for g, a in zip(body.group_of, np.degrees(np.linalg.norm(rvn, axis=1))):
+        angles[g] = round(max(angles.get(g, 0.0), float(a)), 2)
+    report = {"shape": {k: round(v, 4) for k, v in body.anny_values(shape).items()},
+              "facing_turned": yaw0 != 0.0, "facing_chamfer": scores,
+              "pose_difference_deg": angles, "loss_per_round": history,
+              "seconds": round(time.perf_counter() - t_start, 3)}
+    return BodyFit(shape=shape, rotvecs=rvn, rotation=R, translation=t, vertices=V_fit,
+                   standing=V_st, pose=pose, standing_pose=body.base, transforms=T_fit,
+                   standing_transforms=T_st, report=report)
+
+
+def unpose_matrices(body: PosableBody, fit: BodyFit) -> np.ndarray:
+    """(13718, 3, 3) per Anny vertex: the rotation part of its skinning transform from the
+    fitted pose to the standing pose (Anny frame), B_stand B_fit^-1 with B the vertex's blend
+    of bone transforms; carries a displacement off the fitted body into the standing pose."""
+    w = body.weights.double()[:, :, None, None]
+    Bf = (w * fit.transforms[body.indices]).sum(1)[:, :3, :3]
+    Bs = (w * fit.standing_transforms[body.indices]).sum(1)[:, :3, :3]
+    return (Bs @ torch.linalg.inv(Bf)).numpy()

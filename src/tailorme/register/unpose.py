@@ -1,0 +1,204 @@
+"""The standing pose: a skin in template topology carried from the pose of a fitted posable body
+to the model's standing pose by inverse skinning, and back (paper section 3.1: the fitter sees
+the pose it was trained for).
+
+:class:`StandingMap` is the map of one fitted body (:class:`~.body.BodyFit`): the displacement
+of a skin off the template-on-the-fitted-body is turned by each vertex's blend of Anny's bone
+rotations from the fitted pose to the standing pose, and added to the template on the
+standing body. :func:`unpose_skin` fits the posable body's pose to a skin already in template
+topology (the correspondence is known: a least-squares Gauss-Newton on the template's own
+vertices, no closest points) and returns the skin in the standing pose with the inverse map,
+which puts a result (a fit, an edit) back into the skin's own pose.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..core.align import align_skin
+from ..core.template import Template
+from ..mesh.geometry import vertex_normals
+from ..population.correspondence import (anny_to_template, placement_map, template_to_anny,
+                                         to_template)
+from .body import (MAX_STEP, PHEN_PRIOR, PHENOTYPES, POSE_PRIOR, BodyFit, PosableBody,
+                   posable_body, rotvec_matrix, skew, unpose_matrices)
+
+#: Gauss-Newton steps of :func:`fit_pose_to_skin` (the shape is re-linearised every 4).
+POSE_STEPS = 24
+#: Template vertices the pose fit uses: one per this voxel edge (m).
+POSE_VOXEL = 0.02
+
+
+@dataclass(frozen=True)
+class StandingMap:
+    """Inverse skinning of one fitted body, for skins in template topology.
+
+    ``posed_body`` (23752, 3): the template on the fitted body (canonical frame of the fit);
+    ``standing_body`` (23752, 3): the template on the same body standing (population frame);
+    ``rotations`` (23752, 3, 3) Anny frame, fitted -> standing; ``fit_rotation`` (3, 3) of
+    the fit (canonical = anny_to_template(anny) @ R.T + t); ``frame`` (3, 3): Anny -> the
+    population frame (row vectors)."""
+
+    posed_body: np.ndarray
+    standing_body: np.ndarray
+    rotations: np.ndarray
+    fit_rotation: np.ndarray
+    frame: np.ndarray
+
+    def to_standing(self, skin: np.ndarray) -> np.ndarray:
+        """A skin (23752, 3) in the fit's canonical frame and pose -> the standing pose."""
+        d = template_to_anny((np.asarray(skin) - self.posed_body) @ self.fit_rotation)
+        return self.standing_body + np.einsum("nij,nj->ni", self.rotations, d) @ self.frame
+
+    def to_posed(self, standing: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`to_standing`: a standing skin (23752, 3), population frame ->
+        the fitted pose in the fit's canonical frame."""
+        d = (np.asarray(standing) - self.standing_body) @ self.frame.T
+        d = np.linalg.solve(self.rotations, d[..., None])[..., 0]
+        return self.posed_body + anny_to_template(d) @ self.fit_rotation.T
+
+
+def standing_map(body: PosableBody, fit: BodyFit) -> StandingMap:
+    """The :class:`StandingMap` of a fitted body."""
+    corr = body.corr
+    U = unpose_matrices(body, fit)                          # (13718, 3, 3) Anny frame
+    F = body.faces[corr.face_ids]                           # (23752, 3) Anny vertices
+    Ui = np.einsum("nk,nkij->nij", corr.barycentrics, U[F])
+    M = to_template(corr, fit.vertices, placement=False) @ fit.rotation.T + fit.translation
+    return StandingMap(posed_body=M, standing_body=to_template(corr, fit.standing, placement=True),
+                       rotations=Ui, fit_rotation=fit.rotation,
+                       frame=placement_map(corr, True)[0])
+
+
+def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
+                     steps: int = POSE_STEPS) -> BodyFit:
+    """Fit the posable body (rigid placement, the pose of :data:`~.body.JOINTS`, the
+    phenotypes) to a skin (23752, 3) in template topology, metres, +y up: least squares on
+    one template vertex per :data:`POSE_VOXEL` through the known template <-> Anny
+    correspondence (each vertex a fixed barycentric point of an Anny triangle, its normal
+    offset taken off the target). -> :class:`~.body.BodyFit` (canonical frame: the skin's)."""
+    from .frontend import voxel_pick
+
+    t_start = time.perf_counter()
+    corr = body.corr
+    skin = np.asarray(skin, dtype=np.float64)
+    sub = voxel_pick(skin, POSE_VOXEL)
+    nrm = vertex_normals(skin, template.skin_faces, weighting="area")
+    y = (skin - corr.offsets[:, None] * nrm)[sub]                    # (s, 3) targets
+    tri = body.faces[corr.face_ids[sub]]                             # (s, 3) Anny vertices
+    ids, loc = np.unique(tri, return_inverse=True)
+    loc = loc.reshape(tri.shape)
+    bary = corr.barycentrics[sub]
+    shape = {k: 0.0 for k in body.params}
+    shape.update({k: float(v) for k, v in corr.phenotype.items() if k in body.params})
+    rv = torch.zeros(len(body.bones), 3)
+
+    def points(V):  # (..., len(ids), 3) Anny vertices -> (..., s, 3) template points
+        return np.einsum("sk,...skj->...sj", bary, V[..., loc, :])
+
+    # start: Procrustes of the reference body onto the skin
+    v0 = body.rest(shape)[0][ids]
+    with torch.no_grad():
+        V = body.skin(v0, body.rest(shape)[1], body.pose_tensor(rv), ids)[0]
+    X0 = anny_to_template(points(V.double().numpy()))
+    a, b = X0 - X0.mean(0), y - y.mean(0)
+    U_, _, Wt = np.linalg.svd(a.T @ b)
+    R = (U_ @ np.diag([1, 1, np.sign(np.linalg.det(U_ @ Wt))]) @ Wt).T
+    t = y.mean(0) - X0.mean(0) @ R.T
+    k3, n_ph = 3 * len(body.bones), len(PHENOTYPES)
+    stiff = np.repeat(body.stiffness.numpy(), 3) * POSE_PRIOR
+    ph_prior = np.array([PHEN_PRIOR.get(k, 0.0) for k in PHENOTYPES])
+    lo = np.array([body.params[k].bounds[0] for k in PHENOTYPES])
+    hi = np.array([body.params[k].bounds[1] for k in PHENOTYPES])
+    trust = np.r_[np.full(3, MAX_STEP[0]), np.full(3, MAX_STEP[1]), np.full(k3, MAX_STEP[0]),
+                  np.full(n_ph, MAX_STEP[2])]
+    ph_ref = np.array([shape[k] for k in PHENOTYPES])
+    history = []
+    for step in range(steps):
+        if step % 4 == 0:
+            v_ph, dV_ph, bp_ph, dP_ph = body.linearise(shape)
+            v_ph, dV_ph = v_ph[ids], dV_ph[:, ids]
+            p0 = np.array([shape[k] for k in PHENOTYPES])
+            dph = np.zeros(n_ph)
+        coef = torch.from_numpy(dph).float()
+        lin = (v_ph + torch.einsum("k,knj->nj", coef, dV_ph), dV_ph,
+               bp_ph + torch.einsum("k,kxij->xij", coef, dP_ph), dP_ph)
+        with torch.no_grad():
+            V, J = body.jacobian(rv, lin, torch.zeros(n_ph), ids)
+        X = anny_to_template(points(V.double().numpy())) @ R.T + t      # (s, 3)
+        Jx = anny_to_template(points(J.double().numpy())) @ R.T          # (P, s, 3)
+        r = X - y
+        q = X - X.mean(0)
+        Jp = np.empty((len(X), 3, 6 + len(Jx)))
+        Jp[:, :, :3], Jp[:, :, 3:6] = -skew(q), np.eye(3)
+        Jp[:, :, 6:] = Jx.transpose(1, 2, 0)
+        Jf = Jp.reshape(-1, Jp.shape[2]) / np.sqrt(len(X))
+        H, g = Jf.T @ Jf, Jf.T @ (r.reshape(-1) / np.sqrt(len(X)))
+        reg = np.r_[np.zeros(6), stiff, ph_prior]
+        g = g + reg * np.r_[np.zeros(6), rv.numpy().ravel(), p0 + dph - ph_ref]
+        H = H + np.diag(reg)
+        delta = np.linalg.solve(H + 1e-4 * np.diag(np.diag(H)) + 1e-12 * np.eye(len(H)), -g)
+        delta = delta / max(1.0, float(np.max(np.abs(delta) / trust)))
+        ctr = X.mean(0)
+        Q = rotvec_matrix(torch.from_numpy(delta[:3])).numpy()
+        R, t = Q @ R, Q @ (t - ctr) + ctr + delta[3:6]
+        rv = rv + torch.from_numpy(delta[6:6 + k3]).float().reshape(rv.shape)
+        dph = np.clip(dph + delta[6 + k3:], lo - p0, hi - p0)
+        shape.update({k: float(p0[i] + dph[i]) for i, k in enumerate(PHENOTYPES)})
+        history.append(round(1000 * float(np.linalg.norm(r, axis=1).mean()), 3))
+    pose = body.pose_tensor(rv.detach())
+    V_fit, T_fit = body.exact(shape, pose)
+    V_st, T_st = body.exact(shape, body.base)
+    rvn = rv.double().numpy()
+    angles = {}
+    for gname, ang in zip(body.group_of, np.degrees(np.linalg.norm(rvn, axis=1))):
+        angles[gname] = round(max(angles.get(gname, 0.0), float(ang)), 2)
+    report = {"pose_difference_deg": angles, "mean_distance_mm_per_step": history,
+              "shape": {k: round(v, 4) for k, v in body.anny_values(shape).items()},
+              "seconds": round(time.perf_counter() - t_start, 3)}
+    return BodyFit(shape=shape, rotvecs=rvn, rotation=R, translation=t, vertices=V_fit,
+                   standing=V_st, pose=pose, standing_pose=body.base, transforms=T_fit,
+                   standing_transforms=T_st, report=report)
+
+
+@dataclass(frozen=True)
+class Unposed:
+    """A skin in template topology brought to the model's standing pose.
+
+    ``skin`` (23752, 3): standing, in the model frame (aligned as
+    :func:`~tailorme.core.align.align_skin` aligns); ``map``: the :class:`StandingMap`;
+    ``align`` (4, 4): population frame -> model frame; ``report``: pose difference removed
+    per joint group (degrees), the pose fit's mean distance (mm), seconds."""
+
+    skin: np.ndarray
+    map: StandingMap
+    align: np.ndarray
+    report: dict = field(default_factory=dict)
+
+    def to_posed(self, standing: np.ndarray) -> np.ndarray:
+        """A standing skin (23752, 3) in the model frame (e.g. the fitter's or the editor's
+        result for :attr:`skin`) -> the input skin's pose and frame."""
+        A = self.align
+        x = (np.asarray(standing, dtype=np.float64) - A[:3, 3]) @ A[:3, :3]
+        return self.map.to_posed(x)
+
+
+def unpose_skin(skin: np.ndarray, template: Template, sex: str, *,
+                name: str = "skin") -> Unposed:
+    """Bring a skin (23752, 3) in template topology (metres, +y up, e.g. a checked
+    :func:`~tailorme.core.meshio.load_scan` skin) from its own pose (arms raised or lowered,
+    elbows bent, head turned) to the model's standing pose; :meth:`Unposed.to_posed` puts a
+    result back. ``sex`` picks the posable body."""
+    t0 = time.perf_counter()
+    body = posable_body(template, sex)
+    fit = fit_pose_to_skin(body, skin, template)
+    smap = standing_map(body, fit)
+    standing = smap.to_standing(skin)
+    aligned, rep = align_skin(standing, template, name=name)
+    report = {**fit.report, "alignment": {k: rep[k] for k in ("yaw_deg", "translation_m")},
+              "seconds": round(time.perf_counter() - t0, 3)}
+    return Unposed(skin=aligned, map=smap, align=np.asarray(rep["transform"]), report=report)

@@ -1,0 +1,214 @@
+"""Scan registration (tailorme.register, issue 12) on synthetic scans with known truth.
+
+The Anny <-> template correspondence is read from the persistent cache (~/.cache/tailorme),
+computed once per machine. Default tests: the front end on raw-style scans (units, up axis,
+facing, floor), the bad inputs of ``tailorme register`` (one line, exit 2), ``--no-register``,
+and one registration through the CLI. The bench's accuracy sweep and the end-to-end edit of a
+raw scan are slow tests.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("anny")
+
+from tailorme.core.io import read_mesh, write_mesh  # noqa: E402
+from tailorme.errors import InvalidInputError  # noqa: E402
+from tailorme.register.frontend import prepare  # noqa: E402
+from tailorme.register.synthetic import synthetic_scan  # noqa: E402
+
+CLI = [sys.executable, "-m", "tailorme.app.cli"]
+CORR_CACHE = Path.home() / ".cache" / "tailorme"
+UNITS = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _corr_cache():
+    mp = pytest.MonkeyPatch()
+    mp.setenv("TAILORME_CORR_CACHE", str(CORR_CACHE))
+    yield
+    mp.undo()
+
+
+def run(*args, timeout=600):
+    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def one_line_error(res, *words):
+    assert res.returncode == 2, (res.returncode, res.stderr)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("tailorme: error:"), res.stderr
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def raw_scan(template):
+    """A raw-style scan: decimated to SMPL's 6,890 vertices, z up, millimetres, a floor, holes
+    under the soles and in the armpits, turned and moved."""
+    return synthetic_scan(template, "female", 101, topology="decimated", up="z", units="mm",
+                          floor=True, holes=("soles", "armpits"))
+
+
+# --------------------------------------------------------------------------------------------
+# front end
+
+
+@pytest.mark.parametrize("opts", [dict(topology="decimated", up="z", units="mm", floor=True),
+                                  dict(topology="points", units="cm", noise_mm=2.0),
+                                  dict(topology="anny", up="y", units="m", clutter=True,
+                                       floor=True, holes=("soles", "crown"))])
+def test_front_end_finds_units_up_facing_and_floor(template, opts):
+    s = synthetic_scan(template, "male", 102, n_points=30_000, **opts)
+    prep = prepare(s.vertices, s.faces)
+    assert prep.report["units"] == opts["units"]
+    # the canonical frame maps the scan's up to +y (within 5 degrees) and its facing to +-z
+    up = prep.rotation @ np.asarray(s.info["scan_up"])
+    facing = prep.rotation @ np.asarray(s.info["scan_facing"])
+    assert up[1] > np.cos(np.radians(5)), up
+    assert abs(facing[2]) > np.cos(np.radians(20)), facing  # its sign: checked by the fit
+    assert prep.report["floor_planes_removed"] == int(opts.get("floor", False))
+    assert prep.floor == opts.get("floor", False)
+    # the body is kept, the floor and the clutter are not: every kept point is near the body
+    clean = (s.clean * prep.scale) @ prep.rotation.T + prep.translation
+    from scipy.spatial import cKDTree
+
+    d = cKDTree(clean).query(prep.points)[0]
+    assert np.percentile(d, 99) < 0.02 + 3 * opts.get("noise_mm", 0) / 1000
+    assert 1.4 < prep.report["height_m"] < 2.1
+    # to_scan inverts the map
+    assert np.allclose(prep.to_scan(prep.points[:5]),
+                       s.vertices[np.argmin(np.linalg.norm(
+                           s.vertices[:, None] - prep.to_scan(prep.points[:5])[None], axis=2),
+                           axis=0)], atol=1e-6 * UNITS[opts["units"]])
+
+
+def _box(n=20):
+    import trimesh
+
+    b = trimesh.creation.box((0.5, 0.6, 0.45))
+    v, f = trimesh.remesh.subdivide_to_size(b.vertices, b.faces, max_edge=0.02)
+    return v, f
+
+
+def test_front_end_refuses_non_bodies_with_one_line(template, raw_scan):
+    with pytest.raises(InvalidInputError, match="standing human|too few|coincide"):
+        prepare(*_box())
+    s = synthetic_scan(template, "female", 103, topology="anny")
+    v, f = s.vertices, s.faces
+    two = np.r_[v, v + [0.8, 0.0, 0.0]], np.r_[f, f + len(v)]
+    with pytest.raises(InvalidInputError, match="two bodies"):
+        prepare(*two)
+    upper = v[:, 1] > np.percentile(v[:, 1], 60)  # y up in metres: the top 40 %: a fragment
+    keep = np.flatnonzero(upper)
+    remap = np.full(len(v), -1)
+    remap[keep] = np.arange(len(keep))
+    ff = remap[f]
+    with pytest.raises(InvalidInputError, match="fragment|standing"):
+        prepare(v[keep], ff[(ff >= 0).all(1)])
+    with pytest.raises(InvalidInputError, match="too few"):
+        prepare(v[:100], np.zeros((0, 3), int))
+
+
+# --------------------------------------------------------------------------------------------
+# the CLI
+
+
+def test_register_bad_inputs_one_line_exit_2(tmp_path, template):
+    empty = tmp_path / "empty.ply"
+    empty.write_bytes(b"")
+    one_line_error(run("register", empty, "-o", tmp_path / "o.obj", "--sex", "female"),
+                   "empty.ply")
+    box = write_mesh(tmp_path / "box.obj", *_box())
+    one_line_error(run("register", box, "-o", tmp_path / "o.obj", "--sex", "female"),
+                   "box.obj")
+    s = synthetic_scan(template, "male", 104, topology="decimated")
+    two = write_mesh(tmp_path / "two.ply", np.r_[s.vertices, s.vertices + [0.9, 0, 0]],
+                     np.r_[s.faces, s.faces + len(s.vertices)])
+    one_line_error(run("register", two, "-o", tmp_path / "o.obj", "--sex", "male"),
+                   "two bodies")
+    one_line_error(run("register", two, "-o", tmp_path / "o.stl", "--sex", "male"), "-o")
+    one_line_error(run("register", two, "-o", tmp_path / "o.obj"), "--sex")
+    one = write_mesh(tmp_path / "one.ply", s.vertices, s.faces)
+    res = run("fit", one, "-o", tmp_path / "fit", "--no-register")
+    one_line_error(res, "6890 vertices", "--no-register")
+    assert not (tmp_path / "fit").exists() and not (tmp_path / "o.obj").exists()
+
+
+def test_register_cli_writes_skin_in_scan_and_json(tmp_path, template, raw_scan):
+    """``tailorme register`` on a raw-style scan: two meshes in template topology, the JSON
+    of what was done, and against the truth: vertex error and residuals."""
+    scan = write_mesh(tmp_path / "raw_scan.ply", raw_scan.vertices, raw_scan.faces)
+    out, js = tmp_path / "reg" / "body.obj", tmp_path / "reg.json"
+    res = run("register", scan, "-o", out, "--sex", "female", "--json", js)
+    assert res.returncode == 0, res.stderr
+    doc = json.loads(js.read_text())
+    assert doc["units"] == "mm" and doc["up_axis"] == "+z"
+    assert np.dot(doc["facing_vector"], raw_scan.info["scan_facing"]) > np.cos(np.radians(20))
+    assert doc["floor_planes_removed"] == 1
+    for k in ("transform", "pose_difference_deg", "excluded_region", "residuals", "seconds"):
+        assert k in doc
+    assert set(doc["excluded_region"]) == {"head", "hand_l", "hand_r", "toes"}
+    assert np.asarray(doc["transform"]).shape == (4, 4)
+    # the arms were abducted 10-55 degrees: the fit removed a pose difference
+    assert max(doc["pose_difference_deg"][k] for k in ("arm_l", "arm_r")) > 3.0
+    r = doc["residuals"]
+    for k in ("template_to_scan_outside_e", "scan_to_template_outside_e",
+              "template_to_scan_all", "scan_to_template_all"):
+        assert r[k]["mean_mm"] < 2.0 and r[k]["p95_mm"] is not None, (k, r[k])
+    skin = read_mesh(out)
+    in_scan = read_mesh(tmp_path / "reg" / "body_in_scan.obj")
+    assert len(skin.vertices) == len(in_scan.vertices) == template.n_skin
+    assert np.array_equal(skin.faces, template.skin_faces)
+    # in the scan's own frame and units, against the posed truth (outside E)
+    outside = ~template.excluded_mask
+    err = np.linalg.norm(in_scan.vertices - raw_scan.truth_posed, axis=1)[outside] / 1000
+    assert err.mean() < 0.008, err.mean()
+    # the standing skin is in the model frame: +y up, feet near y = 0 like the template's
+    assert abs(np.ptp(skin.vertices[:, 1]) - np.ptp(raw_scan.truth[:, 1])) < 0.01
+
+
+# --------------------------------------------------------------------------------------------
+# slow: accuracy over the bench's cases, the end-to-end edit of a raw scan
+
+
+@pytest.mark.slow
+def test_edit_raw_scan_end_to_end(tmp_path, template, raw_scan):
+    """``tailorme edit raw_scan.ply --waist -0.05 -o out``: registered first (one note), the
+    edit within 2 mm, no intersections."""
+    scan = write_mesh(tmp_path / "raw_scan.ply", raw_scan.vertices, raw_scan.faces)
+    js = tmp_path / "edit.json"
+    res = run("edit", scan, "--waist", "-0.05", "-o", tmp_path / "out", "--json", js,
+              timeout=1200)
+    assert res.returncode == 0, res.stderr
+    notes = [ln for ln in res.stderr.splitlines() if "registering it" in ln]
+    assert len(notes) == 1, res.stderr
+    doc = json.loads(js.read_text())
+    b, a = doc["measurements_before"], doc["measurements_after"]
+    assert abs(a["waist"] - b["waist"] + 0.05) < 0.002, (a["waist"], b["waist"])
+    assert doc["intersections"] == 0
+    assert doc["input"]["registered"] is True
+    assert (tmp_path / "out" / "edit_skin.obj").exists() or any(
+        p.name.endswith("_skin.obj") for p in (tmp_path / "out").iterdir())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["anny_y_m", "points_noise2_z_mm", "anny_all_holes_z_cm"])
+def test_bench_cases_meet_the_residual_bar(template, case):
+    sys.path.insert(0, str(Path(__file__).parents[1] / "bench"))
+    import register as bench
+
+    sex, seed, opts = bench.CASES[case]
+    row = bench.run_case(template, case, sex, seed, opts)
+    assert row["units_ok"] and row["up_ok"]
+    assert row["clean_template_to_surface_outside_e"]["mean_mm"] <= 2.0
+    assert row["clean_surface_to_template_outside_e"]["mean_mm"] <= 2.0
+    assert row["error_posed_outside_e"]["mean_mm"] <= 10.0
