@@ -10,6 +10,7 @@ from tailorme.core import collision as C
 from tailorme.errors import InvalidInputError
 from tailorme.mesh.geometry import vertex_normals
 from tailorme.core.layers import Layers
+from tailorme.mesh import intersect as I
 
 
 # --- the real template --------------------------------------------------------------------
@@ -182,3 +183,91 @@ def test_report_and_validation(template, resolver, wrap_resolved):
         resolver.resolve_wrap(template.mean_skin[:, :2], template.mean_wrap)
     with pytest.raises(ValueError):
         C.CollisionResolver(template, mode="shapeop")
+
+
+# --- the last resort ------------------------------------------------------------------------
+
+def scaled_wrap(mean, s=1.2):
+    """The mean wrap blown up about its centroid: through the skin nearly everywhere."""
+    c = mean.wrap.mean(0)
+    return c + s * (mean.wrap - c)
+
+
+def folded_skin(template, mean, depth=0.03):
+    """A thin fold: a 2.4 cm wide strip of belly skin pushed ``depth`` beneath the wrap."""
+    S = mean.skin.copy()
+    n = vertex_normals(S, template.skin_faces)
+    strip = np.flatnonzero((np.abs(S[:, 0] - 0.02) < 0.012) & (S[:, 1] > 0.95) & (S[:, 1] < 1.15)
+                           & (S[:, 2] > 0.0) & (template.full_to_cut >= 0))
+    gap = np.linalg.norm(S[strip] - mean.wrap[template.full_to_cut[strip]], axis=1)
+    S[strip] -= (gap + depth)[:, None] * n[strip]
+    return S, strip
+
+
+@pytest.mark.parametrize("case", ["scaled", "noise"])
+def test_enforce_inside_on_bad_decodes(template, mean, case):
+    skin = mean.skin
+    wrap = scaled_wrap(mean) if case == "scaled" else \
+        mean.wrap + np.random.default_rng(0).normal(scale=0.004, size=mean.wrap.shape)
+    assert C.count_intersections(skin, wrap, template) > 500
+    assert len(C.wrap_outside_skin(skin, wrap, template)) > 100
+    new, rep = C.enforce_inside(skin, wrap, template)
+    assert rep.converged and rep.final_intersections == 0 and rep.final_outside == 0
+    assert rep.initial_intersections > 500 and rep.projected > 100
+    assert C.count_intersections(skin, new, template) == 0  # both checks, again
+    assert len(C.wrap_outside_skin(skin, new, template)) == 0
+    assert C.wrap_clearance(skin, new, template).max() < 0  # ... and a third: all inside
+    if case == "noise":  # local: only the offending vertices move
+        assert (np.linalg.norm(new - wrap, axis=1) > 0).sum() < 0.05 * len(wrap)
+    with pytest.raises(InvalidInputError):
+        C.enforce_inside(skin, mean.full_wrap(template), template)
+
+
+def test_enforce_inside_shrink_stage(template, mean):
+    """Stages 1 and 3 alone (no inner offset): the shrink towards a deep point converges."""
+    new, rep = C.enforce_inside(mean.skin, scaled_wrap(mean), template, rounds=(3, 0, 24))
+    assert rep.converged and rep.replaced == 0 and rep.shrunk > 0
+    assert C.count_intersections(mean.skin, new, template) == 0
+    assert len(C.wrap_outside_skin(mean.skin, new, template)) == 0
+
+
+def test_untangle_skin_smooths_a_pleat(template, mean):
+    S, strip = folded_skin(template, mean, 0.05)
+    F = template.skin_faces
+
+    def pleats(x):
+        p = I.mesh_intersections(x, F, x, F)
+        p = p[~(F[p[:, 0]][:, :, None] == F[p[:, 1]][:, None, :]).any((1, 2))]
+        return int(np.isin(F[p], strip).any(axis=(1, 2)).sum())
+
+    assert pleats(S) > 0  # the pushed strip folds over its neighbours
+    out, n = C.untangle_skin(S, template, S[strip])
+    assert n > 0 and pleats(out) == 0
+    np.testing.assert_array_equal(out[template.excluded], S[template.excluded])
+    far = cKDTree(mean.skin[strip]).query(mean.skin)[0] > 0.1  # (where the strip was)
+    np.testing.assert_array_equal(out[far], S[far])  # nothing changes far from the pleat
+
+
+def test_lift_excluded_inside(template, mean):
+    skin = mean.skin.copy()
+    skin[template.head] += np.random.default_rng(1).normal(scale=0.002, size=(len(template.head), 3))
+    full = Layers(mean.wrap, skin).full_wrap(template)
+    before = C.wrap_outside_skin(skin, full, template)
+    assert len(before) > 100 and template.excluded_mask[before].all()
+    lifted, n, on_skin, outside = C.lift_excluded_inside(skin, full, template)
+    assert len(C.wrap_outside_skin(skin, lifted, template)) == 0 and len(outside) == 0
+    assert n >= len(before) and 0 < on_skin <= n
+    cut = template.cut_to_full
+    np.testing.assert_array_equal(lifted[cut], full[cut])  # only E moves ...
+    shrink_before = np.linalg.norm(full - skin, axis=1)
+    assert (np.linalg.norm(lifted - skin, axis=1) <= shrink_before + 1e-12).all()  # ... inwards
+
+
+def test_outside_check_covers_e(template, mean):
+    full = mean.full_wrap(template)
+    # the mean's mouth has zero shrink: those E vertices coincide with the skin, not outside
+    assert (np.all(full == mean.skin, axis=1) & template.excluded_mask).sum() > 100
+    assert len(C.wrap_outside_skin(mean.skin, full, template)) == 0
+    nose = template.head[np.argmax(mean.skin[template.head, 2])]
+    full[nose] += [0.0, 0.0, 0.003]  # 3 mm in front of the nose tip
+    np.testing.assert_array_equal(C.wrap_outside_skin(mean.skin, full, template), [nose])

@@ -13,6 +13,12 @@ fixed and moves the other by a projective-dynamics local/global solve of paper E
 
 with a sparse Cholesky factorisation per outer iteration (the matrix changes only when the
 collision set or the weights do). ``mode="viewer"`` reproduces the authors' viewer instead.
+
+The last resort for decodes the resolve cannot clear (not in the paper):
+:func:`enforce_inside` moves the wrap until both checks pass (projection onto the skin's
+inner offset, the offending region replaced by that offset, or shrunk towards a deep inside
+point), :func:`untangle_skin` smooths the skin where it passes through itself (no wrap fits
+beneath such a pleat) and :func:`lift_excluded_inside` brings E of a full wrap inside.
 All positions are metres.
 """
 
@@ -77,10 +83,15 @@ def wrap_outside_skin(skin, wrap, template: Template) -> np.ndarray:
     """(k,) indices of wrap vertices (cut or full numbering) outside the closed skin.
 
     Independent of :func:`find_intersections`: the skin's winding number at each wrap vertex
-    (signed +z ray crossings, exact tie-breaking) is ~1 inside and ~0 outside.
+    (signed +z ray crossings, exact tie-breaking) is ~1 inside and ~0 outside. A full wrap
+    (23752, 3) is checked in E too; there a vertex that coincides with its own skin vertex
+    (zero shrink, e.g. the template's mouth) lies on the skin and is not outside.
     """
-    skin, wrap, _, _ = _inputs(skin, wrap, template)
-    return np.flatnonzero(winding_number(skin, template.skin_faces, wrap) < 0.5)
+    skin, wrap, _, full = _inputs(skin, wrap, template)
+    out = winding_number(skin, template.skin_faces, wrap) < 0.5
+    if full:
+        out &= ~np.all(wrap == skin, axis=1)
+    return np.flatnonzero(out)
 
 
 def wrap_clearance(skin, wrap, template: Template) -> np.ndarray:
@@ -336,3 +347,245 @@ class CollisionResolver:
             face[v[first]] = ff[first]
         face = face[c_idx]
         return fixed_v[fixed_f[face, 0]], fixed_n[face]
+
+
+# ---------------------------------------------------------------------------------------------
+# the last resort: every wrap vertex inside, no crossing, whatever the decode
+
+
+@dataclass(frozen=True)
+class InsideReport:
+    """What :func:`enforce_inside` did: rounds run, wrap vertices projected onto the inner
+    offset surface (stage 1), in the region replaced by the skin's inner offset (stage 2)
+    and in the region shrunk (stage 3), the crossings / outside vertices before and after,
+    and the time."""
+
+    rounds: int
+    projected: int
+    replaced: int
+    shrunk: int
+    initial_intersections: int
+    initial_outside: int
+    final_intersections: int
+    final_outside: int
+    seconds: float
+
+    @property
+    def converged(self) -> bool:
+        return not (self.final_intersections or self.final_outside)
+
+
+#: Depths of the skin's inner offset surface in :func:`enforce_inside`, in margins, tried in
+#: turn where a replaced vertex is still wrong (a fold thinner than twice the depth).
+OFFSETS = np.array([1.0, 0.5, 0.25, 0.125, 1 / 32, 1 / 128])
+#: Stage 3 of :func:`enforce_inside`: the offending region shrunk to these fractions of its
+#: size about its deepest point, then grown by 2 rings and shrunk again.
+SHRINK = (0.3, 0.0)
+#: Stage 3's candidates for the deepest point: the wrap vertices near the region and the
+#: points this far (m) beneath them along the wrap's inward normal (a fold of the skin can
+#: reach deeper than the wrap; the region must then shrink beneath it).
+DEEPER = np.array([0.0, 0.02, 0.04, 0.08, 0.12])
+
+
+def _bands(adj: sp.csr_matrix, region: np.ndarray) -> np.ndarray:
+    """(n,) weights: 1 on ``region``, 0.75, 0.5, 0.25 on the next three rings, else 0."""
+    lam, ring = region.astype(np.float64), region
+    for w in (0.75, 0.5, 0.25):
+        nxt = _grow(adj, ring, 1)
+        lam[nxt & ~ring] = w
+        ring = nxt
+    return lam
+
+
+def enforce_inside(skin, wrap, template: Template, margin: float = 0.0025,
+                   rounds: tuple[int, int, int] = (3, 12, 24)) -> tuple[np.ndarray, InsideReport]:
+    """Move the cut wrap (13391, 3) until no wrap triangle meets the fixed skin (23752, 3) and
+    every wrap vertex is inside it (the checks of :func:`find_intersections` and
+    :func:`wrap_outside_skin`): the last resort for decodes the resolve (paper 5.2) leaves
+    crossing. Each stage keeps the best state so far (fewest offending vertices).
+
+    1. Projection (``rounds[0]`` rounds): each vertex of a crossing face, or outside, that is
+       less than ``margin`` deep goes to ``margin`` beneath its exact closest skin point along
+       the closest-point direction.
+    2. Inner offset (``rounds[1]``): what is still wrong (wrap edges through a thin skin fold,
+       both vertices inside) is replaced, grown by 2 rings a round, by the skin's own inner
+       offset surface ``skin - d n`` (the wrap shares the skin's triangulation outside E),
+       blended into the rest over 3 rings; a replaced vertex still wrong takes the next,
+       shallower depth of :data:`OFFSETS`.
+    3. Shrink (``rounds[2]``): where the skin passes through itself no offset surface is
+       free of it; each connected offending region (with a 3-ring blend) is shrunk towards
+       the deepest point near it (of the wrap vertices within 3 rings and the points up to
+       12 cm beneath them, :data:`DEEPER`: the largest distance inside the skin, a
+       known-inside point) by the factors :data:`SHRINK`, then grown by 2 rings. A region
+       shrunk to its point has only edges from inside points to one deep inside point left.
+
+    Returns the cut wrap (13391, 3) and an :class:`InsideReport`.
+    """
+    from scipy.sparse.csgraph import connected_components
+
+    t0 = time.perf_counter()
+    t = template
+    skin, wrap, _, full = _inputs(skin, wrap, template)
+    if full:
+        raise InvalidInputError(f"enforce_inside takes the cut wrap ({N_WRAP}, 3)")
+    F, SF = t.wrap_faces, t.skin_faces
+    grid, wind = TriangleGrid(skin, SF), TriangleGrid(skin, SF, planar=True, cell=0.5)
+    near, adj = NearestFaces(skin, SF, k=NEAREST_K), adjacency(F, N_WRAP)
+    skin_n = face_normals(skin, SF)
+
+    def check(x):
+        pairs = grid.pairs(x, F)
+        out = wind.winding(x) < 0.5
+        bad = out.copy()
+        bad[F[pairs[:, 0]].ravel()] = True
+        return bad, out, len(pairs)
+
+    W = wrap.copy()
+    bad, out, n_int = check(W)
+    best = [int(bad.sum()), W, bad, out, n_int]
+    initial, projected, replaced, n_rounds = (n_int, int(out.sum())), 0, 0, 0
+
+    def keep(x, b, o, k):
+        if b.sum() < best[0]:
+            best[:] = [int(b.sum()), x, b, o, k]
+
+    for _ in range(rounds[0]):  # 1: projection onto the inner offset surface
+        if not bad.any():
+            break
+        n_rounds += 1
+        i = np.flatnonzero(bad)
+        f, _, c, d = near.closest(W[i])
+        # outward unit direction at the closest point (the face normal for a point on it)
+        u = np.where((d > 1e-12)[:, None], (W[i] - c) / np.maximum(d, 1e-300)[:, None],
+                     skin_n[f])
+        u[~out[i] & (d > 1e-12)] *= -1.0
+        go = np.where(out[i], True, d < margin)
+        W = W.copy()
+        W[i[go]] = c[go] - margin * u[go]
+        projected += int(go.sum())
+        bad, out, n_int = check(W)
+        keep(W, bad, out, n_int)
+
+    base, bad = best[1], best[2]
+    safe_at, normals = skin[t.cut_to_full], vertex_normals(skin, SF)[t.cut_to_full]
+    level, region = np.zeros(N_WRAP, np.int64), np.zeros(N_WRAP, bool)
+    for _ in range(rounds[1]):  # 2: the skin's inner offset
+        if not bad.any():
+            break
+        n_rounds += 1
+        level[_grow(adj, bad & region, 1)] += 1  # replaced already and still wrong
+        region = _grow(adj, region | bad, 2)
+        depth = margin * OFFSETS[np.minimum(level, len(OFFSETS) - 1)]
+        W = base + _bands(adj, region)[:, None] * (safe_at - depth[:, None] * normals - base)
+        bad, out, n_int = check(W)
+        replaced = max(replaced, int(region.sum()))
+        keep(W, bad, out, n_int)
+
+    base, bad = best[1], best[2]
+    region, k = np.zeros(N_WRAP, bool), 0
+    inward = -vertex_normals(base, F)
+    for _ in range(rounds[2]):  # 3: shrink towards the deepest point nearby
+        if not bad.any():
+            break
+        n_rounds += 1
+        if k % len(SHRINK) == 0:
+            region = _grow(adj, region | bad, 2)
+        factor, k = SHRINK[k % len(SHRINK)], k + 1
+        lam = _bands(adj, region)
+        moving = np.flatnonzero(lam > 0)
+        _, comp = connected_components(adj[moving][:, moving], directed=False)
+        W = base.copy()
+        for c in range(comp.max() + 1):
+            members = moving[comp == c]
+            mask = np.zeros(N_WRAP, bool)
+            mask[members] = True
+            cand = np.flatnonzero(_grow(adj, mask, 3))
+            pts = (base[cand][None] - DEEPER[:, None, None] * inward[cand][None]).reshape(-1, 3)
+            clearance = np.where(wind.winding(pts) > 0.5, near.closest(pts)[3], -np.inf)
+            q = pts[int(np.argmax(clearance))]
+            W[members] += (lam[members] * (1.0 - factor))[:, None] * (q - base[members])
+        bad, out, n_int = check(W)
+        keep(W, bad, out, n_int)
+
+    _, W, bad, out, n_int = best
+    return W, InsideReport(
+        rounds=n_rounds, projected=projected, replaced=replaced,
+        shrunk=int(region.sum()), initial_intersections=initial[0], initial_outside=initial[1],
+        final_intersections=n_int, final_outside=int(out.sum()),
+        seconds=time.perf_counter() - t0)
+
+
+def untangle_skin(skin, template: Template, near: np.ndarray, crossed: np.ndarray | None = None,
+                  radius: float = 0.05, rounds: int = 8,
+                  step: float = 0.5) -> tuple[np.ndarray, int]:
+    """Smooth away the skin (23752, 3) where no wrap can lie beneath it: pleats near the
+    points ``near`` (k, 3), where skin faces within ``radius`` meet faces they share no vertex
+    with (the skin passes through itself), and the skin faces ``crossed`` (j,) (a fold the
+    wrap could not be moved out of). Those vertices and 2 rings around them, outside E, take
+    3 explicit uniform-Laplacian steps of ``step`` (the crossed faces once, the pleats until
+    none is left, at most ``rounds`` times). :class:`~tailorme.shape.post.PostProcessor`
+    calls this only when :func:`enforce_inside` did not converge.
+
+    Returns the skin (23752, 3) and the number of skin vertices moved.
+    """
+    from scipy.spatial import cKDTree
+
+    from ..mesh.geometry import uniform_laplacian
+
+    t, SF = template, template.skin_faces
+    S = check_points("skin", skin, N_SKIN).copy()
+    near = np.asarray(near, dtype=np.float64).reshape(-1, 3)
+    lap, adj = uniform_laplacian(SF, N_SKIN), adjacency(SF, N_SKIN)
+    moved = np.zeros(N_SKIN, bool)
+
+    def smooth(vertices):
+        mask = np.zeros(N_SKIN, bool)
+        mask[vertices] = True
+        mask = _grow(adj, mask, 2) & ~t.excluded_mask
+        for _ in range(3):
+            S[mask] += step * (lap @ S)[mask]
+        moved[mask] = True
+
+    if crossed is not None and len(crossed):
+        smooth(SF[np.asarray(crossed)].ravel())
+    if not len(near):
+        return S, int(moved.sum())
+    close = cKDTree(near).query(S[SF].mean(axis=1), distance_upper_bound=radius)[0] < np.inf
+    rows = np.flatnonzero(close & ~t.excluded_mask[SF].all(axis=1))
+    for _ in range(rounds):
+        pairs = TriangleGrid(S, SF).pairs(S, SF, rows)
+        pairs = pairs[~(SF[pairs[:, 0]][:, :, None] == SF[pairs[:, 1]][:, None, :]).any((1, 2))]
+        if not len(pairs):
+            break
+        smooth(SF[pairs].ravel())
+    return S, int(moved.sum())
+
+
+def lift_excluded_inside(skin, full_wrap, template: Template,
+                         halvings: int = 8) -> tuple[np.ndarray, int, int, np.ndarray]:
+    """The E part of a full wrap (23752, 3) inside the skin (23752, 3): each E vertex outside
+    the skin (winding number, as :func:`wrap_outside_skin`) has its shrink (the offset from
+    its skin vertex) halved, up to ``halvings`` times, then is put on its skin vertex. Where
+    the decoded skin folds over itself the shrink along the normal can leave the skin; the
+    skin vertex itself is on the skin.
+
+    Returns the full wrap (23752, 3), the number of E vertices lifted, of those put on the
+    skin, and the (k,) full-wrap vertices still outside (as :func:`wrap_outside_skin` of the
+    result: cut-wrap vertices only, since E ends inside or on the skin).
+    """
+    skin, full, _, is_full = _inputs(skin, full_wrap, template)
+    if not is_full:
+        raise InvalidInputError(f"lift_excluded_inside takes a full wrap ({N_SKIN}, 3)")
+    full = full.copy()
+    wind = TriangleGrid(skin, template.skin_faces, planar=True, cell=0.5)
+    out = (wind.winding(full) < 0.5) & ~np.all(full == skin, axis=1)
+    idx, lifted = np.flatnonzero(out & template.excluded_mask), np.zeros(N_SKIN, bool)
+    for _ in range(halvings):
+        if not len(idx):
+            break
+        lifted[idx] = True
+        full[idx] = 0.5 * (skin[idx] + full[idx])
+        idx = idx[wind.winding(full[idx]) < 0.5]
+    full[idx] = skin[idx]
+    out[template.excluded] = False
+    return full, int(lifted.sum()), len(idx), np.flatnonzero(out)

@@ -9,7 +9,10 @@
   template only and is factorised once, each new wrap costs one back-substitution.
 
 Collision resolution (5.2) lives in :mod:`tailorme.core.collision`; :class:`PostProcessor` runs the
-whole chain (symmetrise, stitch the scan's head, smooth, resolve, count, embed the bones).
+whole chain (symmetrise, stitch the scan's head, smooth, resolve, its last resort, lift E
+inside, count, embed the bones). The chain ends with no skin/wrap crossing and every vertex
+of the full wrap, E included, inside the skin (or on it, where E's shrink is zero), whatever
+the decode.
 """
 
 from __future__ import annotations
@@ -72,41 +75,22 @@ class BoneEmbedding:
 
     def __call__(self, layers: Layers, shrink: bool = True) -> np.ndarray:
         """(36860, 3) bone vertices for ``layers`` (its full wrap, E from the skin)."""
-        full = layers.full_wrap(self.template, shrink=shrink)
+        return self.from_full_wrap(layers.full_wrap(self.template, shrink=shrink))
+
+    def from_full_wrap(self, full: np.ndarray) -> np.ndarray:
+        """(36860, 3) bone vertices for a full wrap (23752, 3)."""
+        full = check_points("full skeleton wrap", full, N_SKIN)
         bones = self.template.bones.vertices
         disp = full[self.centres] - self.rest[self.centres]
         return bones + self.warp.displacement(bones, disp)
 
 
 SIDES = ("wrap", "skin", "none")
+#: Cycles of the last resort (:meth:`PostProcessor._last_resort`) and how many of them
+#: resolve the wrap again after smoothing the skin (the resolve is its costly part).
+LAST_RESORT_CYCLES, RESOLVED_CYCLES = 8, 2
 #: The resolver settings of the chain: the paper's, stopping as soon as nothing crosses.
 POST_COLLISION = CollisionConfig(settle=False)
-
-
-def clamp_wrap_inside(skin: np.ndarray, wrap: np.ndarray, template: Template,
-                      margin: float = 0.0025, rounds: int = 5) -> tuple[np.ndarray, int]:
-    """Last resort after the resolve: every wrap vertex of a crossing triangle or outside
-    the skin is projected to ``margin`` beneath the plane of its nearest skin face.
-
-    Returns the cut wrap (13391, 3) and the number of vertices moved (0 when nothing crossed).
-    """
-    from ..core.collision import NEAREST_K, find_intersections, wrap_outside_skin
-    from ..mesh.closest import NearestFaces
-    from ..mesh.geometry import face_normals
-
-    wrap, moved, t = np.array(wrap, dtype=np.float64), 0, template
-    for _ in range(rounds):
-        pairs = find_intersections(skin, wrap, t)
-        bad = np.union1d(np.unique(t.wrap_faces[pairs[:, 1]]), wrap_outside_skin(skin, wrap, t))
-        if not len(bad):
-            break
-        f = NearestFaces(skin, t.skin_faces, k=NEAREST_K).closest(wrap[bad])[0]
-        n = face_normals(skin, t.skin_faces)[f]
-        depth = np.sum((wrap[bad] - skin[t.skin_faces[f, 0]]) * n, axis=1)
-        go = depth > -margin
-        wrap[bad[go]] -= (depth[go] + margin)[:, None] * n[go]
-        moved += int(go.sum())
-    return wrap, moved
 
 
 @dataclass(frozen=True)
@@ -121,8 +105,14 @@ class PostConfig:
     as nothing crosses, as the paper's does (4-6 outer iterations on fits of the open
     population, 0.5-0.8 s); the population build settles the colliding vertices to the full
     2.5 mm depth instead (13-17 iterations, 1.5-1.9 s).
-    ``fallback``: a resolve that leaves crossings gets a second, wrap-side round, then a clamp
-    of the wrap vertices still crossing.
+    ``fallback``: a resolve that leaves crossings gets a second, wrap-side round, then the
+    last resort (:meth:`PostProcessor._last_resort`: closest-point projection onto the skin's
+    inner offset, the offending region replaced by that offset or shrunk towards a deep
+    point, :func:`~tailorme.core.collision.enforce_inside`, and where the skin passes
+    through itself the skin smoothed there first), which ends with no crossing and every
+    wrap vertex inside; E vertices of the full wrap outside the skin get their shrink
+    halved until inside, or are put on the skin
+    (:func:`~tailorme.core.collision.lift_excluded_inside`). Both run only where needed.
     """
 
     face_blend: float = FACE_BLEND
@@ -151,17 +141,25 @@ class PostResult:
     """Post-processed ``layers``, the ``full_wrap`` (23752, 3), ``bones`` (36860, 3) or None,
     the two independent checks after the chain and the time per step (seconds).
 
-    ``seconds`` keys: symmetrize (with the head stitch), smooth, resolve, shrink, bones,
-    check."""
+    ``intersections``: crossing (skin face, cut wrap face) pairs; ``wrap_outside``: vertices
+    of the full wrap outside the skin, E included (:func:`~tailorme.core.collision.wrap_outside_skin`).
+    ``last_resort``: the :class:`~tailorme.core.collision.InsideReport` when the resolve left
+    crossings; ``untangled``: skin vertices smoothed by the last resort where the skin passed
+    through itself; ``lifted`` / ``on_skin``: E vertices whose shrink was reduced / removed.
+    ``seconds`` keys: symmetrize (with the head stitch), smooth, resolve (with the last
+    resort), shrink (with the E lift and its winding numbers), bones, check."""
 
     layers: Layers
     full_wrap: np.ndarray
     bones: np.ndarray | None
     intersections: int        # skin/wrap triangle pairs (grid + exact test)
-    wrap_outside: int         # wrap vertices outside the skin (winding number)
+    wrap_outside: int         # full-wrap vertices outside the skin (winding number)
     report: object | None     # the CollisionReport of the resolve
     fallback_report: object | None = None  # the second round, when the first left crossings
-    clamped: int = 0          # wrap vertices moved by the last-resort clamp
+    last_resort: object | None = None      # InsideReport, when the second round left some
+    untangled: int = 0        # skin vertices smoothed where the skin passed through itself
+    lifted: int = 0
+    on_skin: int = 0
     seconds: dict = field(default_factory=dict)
 
 
@@ -208,7 +206,7 @@ class PostProcessor:
     def __call__(self, layers: Layers, scan: np.ndarray | None = None,
                  resolve: str | None = None) -> PostResult:
         """Post-process ``layers``; ``scan`` (23752, 3): stitch its head back (delta mode)."""
-        from ..core.collision import count_intersections, wrap_outside_skin
+        from ..core.collision import count_intersections, lift_excluded_inside, wrap_outside_skin
 
         cfg, t = self.config, self.template
         side = resolve or cfg.resolve
@@ -229,29 +227,70 @@ class PostProcessor:
         if cfg.smooth:
             skin = smooth_skin(skin, t)
         lap("smooth")
-        wrap, report, fb, clamped = layers.wrap, None, None, 0
+        wrap, report, fb, last, untangled = layers.wrap, None, None, None, 0
         if side != "none":
             s1, w1, report = self._resolve(side, skin, wrap)
             if cfg.fallback and _crossing(report):
                 # the wrap side is the robust one: a skin-side resolve that failed is
-                # dropped and the wrap resolved instead; then a clamp as the last resort
+                # dropped and the wrap resolved instead; then the last resort
                 if side == "wrap":
                     skin, wrap = s1, w1
                 skin, wrap, fb = self._resolve("wrap", skin, wrap)
                 if _crossing(fb):
-                    wrap, clamped = clamp_wrap_inside(skin, wrap, t, self.resolver.margin)
+                    skin, wrap, last, untangled = self._last_resort(skin, wrap)
             else:
                 skin, wrap = s1, w1
         lap("resolve")
         out = Layers(wrap, skin)
-        full = out.full_wrap(t, shrink=cfg.shrink)
+        full, lifted, on_skin, outside = out.full_wrap(t, shrink=cfg.shrink), 0, 0, None
+        if side != "none" and cfg.fallback:  # (its winding numbers are the outside check)
+            full, lifted, on_skin, outside = lift_excluded_inside(skin, full, t)
         lap("shrink")
-        bones = self.bone_embedding(out, shrink=cfg.shrink) if cfg.bones else None
+        bones = self.bone_embedding.from_full_wrap(full) if cfg.bones else None
         lap("bones")
         n_int = count_intersections(skin, wrap, t)
-        n_out = len(wrap_outside_skin(skin, wrap, t))
+        n_out = len(wrap_outside_skin(skin, full, t) if outside is None else outside)
         lap("check")
-        return PostResult(out, full, bones, n_int, n_out, report, fb, clamped, secs)
+        return PostResult(out, full, bones, n_int, n_out, report, fb, last, untangled, lifted,
+                          on_skin, secs)
+
+    def _last_resort(self, skin, wrap, cycles: int = LAST_RESORT_CYCLES):
+        """The wrap moved inside the skin whatever the decode (the fallback of paper 5.2's
+        resolve): the local stages of :func:`~tailorme.core.collision.enforce_inside`
+        (projection, inner offset). Where they cannot converge (the skin passes through
+        itself there, or folds deeper than the wrap can follow) a cycle smooths the skin
+        there (:func:`~tailorme.core.collision.untangle_skin`: the pleats near what is still
+        wrong, from the second cycle on also the skin faces still crossed), resolves the wrap
+        against the mended skin (the first :data:`RESOLVED_CYCLES` cycles: a smooth wrap
+        rather than a projected one) and enforces again, the second half of the cycles with
+        the shrink stage; at most ``cycles`` cycles.
+
+        Returns (skin, cut wrap, the last :class:`~tailorme.core.collision.InsideReport`,
+        skin vertices smoothed)."""
+        from ..core.collision import (enforce_inside, find_intersections, untangle_skin,
+                                      wrap_outside_skin)
+
+        t, margin, untangled = self.template, self.resolver.margin, 0
+        local, full = (3, 12, 0), (3, 12, 24)
+        wrap, last = enforce_inside(skin, wrap, t, margin, rounds=local)
+        was_full = False
+        for k in range(cycles):
+            if last.converged:
+                break
+            pairs = find_intersections(skin, wrap, t)
+            near = np.concatenate([skin[t.skin_faces[pairs[:, 0]]].reshape(-1, 3),
+                                   wrap[wrap_outside_skin(skin, wrap, t)]])
+            skin2, n = untangle_skin(skin, t, near, pairs[:, 0] if k else None)
+            if n:
+                skin, untangled = skin2, untangled + n
+                if k < RESOLVED_CYCLES:
+                    wrap = self.resolver.resolve_wrap(skin, wrap)[0]
+            elif was_full:  # nothing changed since a full enforce: it would repeat itself
+                break
+            # the shrink stage where the skin is left as it is, and in the second half
+            was_full = not n or 2 * k >= cycles
+            wrap, last = enforce_inside(skin, wrap, t, margin, rounds=full if was_full else local)
+        return skin, wrap, last, untangled
 
     def _resolve(self, side, skin, wrap):
         if side == "wrap":
