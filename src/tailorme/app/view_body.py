@@ -15,15 +15,14 @@ call on the public library (paper 6.5 for the edits, section 5 for the post-proc
   delta it adds is taken relative to the current body, so the preview starts where the body is.
 * :meth:`Session.commit` is the full edit + post-processing run when the slider is released.
 
-``python -m tailorme.app.view_body --bench 50`` measures the preview latency (median and p95
-over N updates) and the commit time.
+``bench/editor.py`` measures both (median and p95 of the previews over a 50-update drag, of
+the commits over several releases), in process and end to end in headless Chromium.
 """
 
 from __future__ import annotations
 
 import io
 import json
-import os
 import tempfile
 import threading
 import time
@@ -361,44 +360,3 @@ class Session:
                 zf.writestr(f"{stem}.json", json.dumps(b.summary(), indent=1))
         return buf.getvalue()
 
-
-def bench(n: int = 50, sex: str = "female", measurement: str = "waist") -> dict:
-    """Latency of one slider drag of ``n`` updates (seconds: median, p95; the first update of
-    a drag also probes the gain) and of the commit on release (edit solve + post-processing)."""
-    import torch
-
-    s = Session(Models())
-    body = s.sample(sex, seed=0)
-    s.pipeline().model.decode(body.code[None])      # the first decode warms the network
-    start = body.measured[measurement]
-    sd = s.pipeline().model.measurement_std(measurement)
-    targets = start - np.linspace(0.0, 1.5 * sd, n + 1)[1:]
-    times = [s.preview({measurement: float(t)}).seconds for t in targets]
-    t0 = time.perf_counter()
-    body = s.commit(s.request_with({measurement: float(targets[-1])}))
-    return {"n": n, "measurement": measurement, "sex": sex,
-            "loadavg_1min": os.getloadavg()[0],
-            "change_mm": 1000 * float(targets[-1] - start),
-            "torch_threads": torch.get_num_threads(),
-            "preview_median_ms": 1000 * float(np.median(times)),
-            "preview_p95_ms": 1000 * float(np.percentile(times, 95)),
-            "preview_first_ms": 1000 * times[0],
-            "commit_s": time.perf_counter() - t0,
-            "commit_post_s": float(sum(body.post.seconds.values())),
-            "commit_error_mm": 1000 * (body.measured[measurement] - float(targets[-1])),
-            "commit_intersections": int(body.post.intersections)}
-
-
-if __name__ == "__main__":  # pragma: no cover
-    import argparse
-
-    p = argparse.ArgumentParser(description=bench.__doc__)
-    p.add_argument("--bench", type=int, default=50)
-    p.add_argument("--sex", default="female")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    a = p.parse_args()
-    if a.threads:
-        import torch
-
-        torch.set_num_threads(a.threads)
-    print(json.dumps(bench(a.bench, a.sex), indent=1))
