@@ -40,8 +40,12 @@ distributions, and subject k depends only on (seed, k). The split of skeletal an
 parameters is open-v1's: weight, muscle and girth / fat / volume changes are soft tissue;
 height, proportions, lengths, frame widths and the pose are the skeleton.
 
-Reached (bench/ansur.py, 200 bodies per sex): see ``bench/results/ansur.json``; the module
-docstring of bench/ansur.py has the table.
+Reached (bench/ansur.py, 600 bodies per sex, ``bench/results/ansur.json``): on the 520
+ANSUR-drawn bodies, means within 0.11 ANSUR SD (female) / 0.08 (male), SDs x0.92-1.04 /
+x0.94-1.09, correlations within 0.096 / 0.04 of ANSUR's (the 520 drawn rows themselves: 0.075
+/ 0.043, the sampling noise); the 80 tail bodies per sex reach BMI 15.9-47.6 / 15.4-48.4,
+stature -2.9..+2.9 / -3.2..+3.0 SD and ages 18-83; the whole population's SDs are wider
+(x0.98-1.26, the tails' share).
 """
 
 from __future__ import annotations
