@@ -110,6 +110,7 @@ def test_chain_ends_inside_whatever_the_decode(template, mean, no_resolve, case)
     res = no_resolve(bad)
     assert res.report.final_intersections > 0 and res.fallback_report.final_intersections > 0
     assert res.last_resort is not None and res.last_resort.converged
+    assert res.seconds["last_resort"] > 0
     _both_checks(template, res)
     assert res.bones.shape == (36860, 3)
     if case == "fold":  # the fold is smoothed away: no wrap can lie beneath it
@@ -129,7 +130,7 @@ def test_chain_on_the_mean_needs_no_fallback(template, mean):
 
     res = PostProcessor(template, "female").warm()(mean)
     assert res.last_resort is None and res.fallback_report is None
-    assert res.lifted == res.on_skin == res.untangled == 0
+    assert res.lifted == res.on_skin == res.untangled == 0 and "last_resort" not in res.seconds
     _both_checks(template, res)
     np.testing.assert_array_equal(res.full_wrap, res.layers.full_wrap(template))  # no lift
 

@@ -146,8 +146,9 @@ class PostResult:
     ``last_resort``: the :class:`~tailorme.core.collision.InsideReport` when the resolve left
     crossings; ``untangled``: skin vertices smoothed by the last resort where the skin passed
     through itself; ``lifted`` / ``on_skin``: E vertices whose shrink was reduced / removed.
-    ``seconds`` keys: symmetrize (with the head stitch), smooth, resolve (with the last
-    resort), shrink (with the E lift and its winding numbers), bones, check."""
+    ``seconds`` keys: symmetrize (with the head stitch), smooth, resolve (both rounds),
+    last_resort (only where it ran), shrink (with the E lift and its winding numbers), bones,
+    check."""
 
     layers: Layers
     full_wrap: np.ndarray
@@ -237,10 +238,13 @@ class PostProcessor:
                     skin, wrap = s1, w1
                 skin, wrap, fb = self._resolve("wrap", skin, wrap)
                 if _crossing(fb):
+                    lap("resolve")
                     skin, wrap, last, untangled = self._last_resort(skin, wrap)
+                    lap("last_resort")
             else:
                 skin, wrap = s1, w1
-        lap("resolve")
+        if "resolve" not in secs:
+            lap("resolve")
         out = Layers(wrap, skin)
         full, lifted, on_skin, outside = out.full_wrap(t, shrink=cfg.shrink), 0, 0, None
         if side != "none" and cfg.fallback:  # (its winding numbers are the outside check)
