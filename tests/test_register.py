@@ -212,3 +212,28 @@ def test_bench_cases_meet_the_residual_bar(template, case):
     assert row["clean_template_to_surface_outside_e"]["mean_mm"] <= 2.0
     assert row["clean_surface_to_template_outside_e"]["mean_mm"] <= 2.0
     assert row["error_posed_outside_e"]["mean_mm"] <= 10.0
+
+
+# --------------------------------------------------------------------------------------------
+# unposing a skin already in template topology (issue 11 item 3)
+
+
+def test_unpose_skin_removes_the_arm_pose_and_inverts(template):
+    from tailorme.core.align import align_skin
+    from tailorme.register.unpose import unpose_skin
+
+    s = synthetic_scan(template, "female", 105, topology="anny", up="y", yaw_deg=0.0)
+    posed, _ = align_skin(s.truth_posed, template)
+    truth, _ = align_skin(s.truth, template)
+    u = unpose_skin(posed, template, "female")
+    out = ~template.excluded_mask
+    before = np.linalg.norm(posed - truth, axis=1)[out].mean()
+    after = np.linalg.norm(u.skin - truth, axis=1)[out].mean()
+    assert after < 0.6 * before, (before, after)
+    assert max(u.report["pose_difference_deg"][k] for k in ("arm_l", "arm_r")) > 3.0
+    # to_posed inverts the map exactly (the fitter's result goes back into the skin's pose)
+    assert np.abs(u.to_posed(u.skin) - posed).max() < 1e-9
+    moved = u.skin + [0.0, 0.0, 0.01]
+    assert np.abs(u.map.to_standing(u.map.to_posed(
+        (moved - u.align[:3, 3]) @ u.align[:3, :3])) - (moved - u.align[:3, 3]) @ u.align[:3, :3]
+    ).max() < 1e-9

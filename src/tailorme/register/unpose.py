@@ -24,11 +24,11 @@ from ..core.template import Template
 from ..mesh.geometry import vertex_normals
 from ..population.correspondence import (anny_to_template, placement_map, template_to_anny,
                                          to_template)
-from .body import (MAX_STEP, PHEN_PRIOR, PHENOTYPES, POSE_PRIOR, BodyFit, PosableBody,
+from .body import (LOCAL_PRIOR, MAX_STEP, PHEN_PRIOR, PHENOTYPES, POSE_PRIOR, BodyFit, PosableBody,
                    posable_body, rotvec_matrix, skew, unpose_matrices)
 
-#: Gauss-Newton steps of :func:`fit_pose_to_skin` (the shape is re-linearised every 4).
-POSE_STEPS = 24
+#: Gauss-Newton steps of :func:`fit_pose_to_skin`.
+POSE_STEPS = 10
 #: Template vertices the pose fit uses: one per this voxel edge (m).
 POSE_VOXEL = 0.02
 
@@ -77,7 +77,7 @@ def standing_map(body: PosableBody, fit: BodyFit) -> StandingMap:
 def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
                      steps: int = POSE_STEPS) -> BodyFit:
     """Fit the posable body (rigid placement, the pose of :data:`~.body.JOINTS`, the
-    phenotypes) to a skin (23752, 3) in template topology, metres, +y up: least squares on
+    phenotypes and local changes, each with its prior) to a skin (23752, 3) in template topology, metres, +y up: least squares on
     one template vertex per :data:`POSE_VOXEL` through the known template <-> Anny
     correspondence (each vertex a fixed barycentric point of an Anny triangle, its normal
     offset taken off the target). -> :class:`~.body.BodyFit` (canonical frame: the skin's)."""
@@ -109,47 +109,64 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
     U_, _, Wt = np.linalg.svd(a.T @ b)
     R = (U_ @ np.diag([1, 1, np.sign(np.linalg.det(U_ @ Wt))]) @ Wt).T
     t = y.mean(0) - X0.mean(0) @ R.T
-    k3, n_ph = 3 * len(body.bones), len(PHENOTYPES)
+    k3, names = 3 * len(body.bones), list(PHENOTYPES) + list(body.local)
+    m = len(names)
     stiff = np.repeat(body.stiffness.numpy(), 3) * POSE_PRIOR
-    ph_prior = np.array([PHEN_PRIOR.get(k, 0.0) for k in PHENOTYPES])
-    lo = np.array([body.params[k].bounds[0] for k in PHENOTYPES])
-    hi = np.array([body.params[k].bounds[1] for k in PHENOTYPES])
+    sh_prior = np.array([PHEN_PRIOR.get(k, 0.0) for k in PHENOTYPES]
+                        + [LOCAL_PRIOR / body.params[k].sd ** 2 for k in body.local])
+    lo = np.array([body.params[k].bounds[0] for k in names])
+    hi = np.array([body.params[k].bounds[1] for k in names])
     trust = np.r_[np.full(3, MAX_STEP[0]), np.full(3, MAX_STEP[1]), np.full(k3, MAX_STEP[0]),
-                  np.full(n_ph, MAX_STEP[2])]
-    ph_ref = np.array([shape[k] for k in PHENOTYPES])
-    history = []
-    for step in range(steps):
-        if step % 4 == 0:
-            v_ph, dV_ph, bp_ph, dP_ph = body.linearise(shape)
-            v_ph, dV_ph = v_ph[ids], dV_ph[:, ids]
-            p0 = np.array([shape[k] for k in PHENOTYPES])
-            dph = np.zeros(n_ph)
-        coef = torch.from_numpy(dph).float()
-        lin = (v_ph + torch.einsum("k,knj->nj", coef, dV_ph), dV_ph,
-               bp_ph + torch.einsum("k,kxij->xij", coef, dP_ph), dP_ph)
+                  np.full(len(PHENOTYPES), MAX_STEP[2]), np.full(len(body.local), MAX_STEP[3])]
+    ref = np.array([shape[k] for k in names])
+    # local changes: Anny blends one target per side, so each is linear on either side
+    lt_v, lt_p = body.local_tables(shape)
+    lt_v = lt_v[:, :, ids]
+    history, best, scale = [], None, 1.0
+    for _ in range(steps):
+        # the shape is linearised at every step (exact: Anny's phenotypes blend between
+        # anchor shapes, a linear model drifts), so a step that made it worse can be undone
+        v_ph, dV_ph, bp_ph, dP_ph = body.linearise(shape)
+        c = np.array([shape[k] for k in body.local])
+        side = torch.from_numpy((c >= 0).astype(np.float32))
+        dV = torch.cat([dV_ph[:, ids], side[:, None, None] * lt_v[0]
+                        - (1 - side)[:, None, None] * lt_v[1]])
+        dP = torch.cat([dP_ph, side[:, None, None, None] * lt_p[0]
+                        - (1 - side)[:, None, None, None] * lt_p[1]])
         with torch.no_grad():
-            V, J = body.jacobian(rv, lin, torch.zeros(n_ph), ids)
+            V, J = body.jacobian(rv, (v_ph[ids], dV, bp_ph, dP), torch.zeros(m), ids)
         X = anny_to_template(points(V.double().numpy())) @ R.T + t      # (s, 3)
         Jx = anny_to_template(points(J.double().numpy())) @ R.T          # (P, s, 3)
         r = X - y
+        dist = float(np.linalg.norm(r, axis=1).mean())
+        history.append(round(1000 * dist, 3))
+        if best is None or dist <= best[0]:  # (equal: the best again, after a step back)
+            if best is not None and dist < best[0]:
+                scale = min(1.0, 1.5 * scale)
+            best = (dist, R.copy(), t.copy(), rv.clone(), dict(shape))
+        else:  # the step made it worse: back to the best, half the step
+            _, R, t, rv, shape = best
+            R, t, rv, shape, scale = R.copy(), t.copy(), rv.clone(), dict(shape), 0.5 * scale
+            continue
         q = X - X.mean(0)
         Jp = np.empty((len(X), 3, 6 + len(Jx)))
         Jp[:, :, :3], Jp[:, :, 3:6] = -skew(q), np.eye(3)
         Jp[:, :, 6:] = Jx.transpose(1, 2, 0)
         Jf = Jp.reshape(-1, Jp.shape[2]) / np.sqrt(len(X))
         H, g = Jf.T @ Jf, Jf.T @ (r.reshape(-1) / np.sqrt(len(X)))
-        reg = np.r_[np.zeros(6), stiff, ph_prior]
-        g = g + reg * np.r_[np.zeros(6), rv.numpy().ravel(), p0 + dph - ph_ref]
+        now = np.array([shape[k] for k in names])
+        reg = np.r_[np.zeros(6), stiff, sh_prior]
+        g = g + reg * np.r_[np.zeros(6), rv.numpy().ravel(), now - ref]
         H = H + np.diag(reg)
         delta = np.linalg.solve(H + 1e-4 * np.diag(np.diag(H)) + 1e-12 * np.eye(len(H)), -g)
-        delta = delta / max(1.0, float(np.max(np.abs(delta) / trust)))
+        delta = delta / max(1.0, float(np.max(np.abs(delta) / (scale * trust))))
         ctr = X.mean(0)
         Q = rotvec_matrix(torch.from_numpy(delta[:3])).numpy()
         R, t = Q @ R, Q @ (t - ctr) + ctr + delta[3:6]
         rv = rv + torch.from_numpy(delta[6:6 + k3]).float().reshape(rv.shape)
-        dph = np.clip(dph + delta[6 + k3:], lo - p0, hi - p0)
-        shape.update({k: float(p0[i] + dph[i]) for i, k in enumerate(PHENOTYPES)})
-        history.append(round(1000 * float(np.linalg.norm(r, axis=1).mean()), 3))
+        new = np.clip(now + delta[6 + k3:], lo, hi)
+        shape.update({k: float(new[i]) for i, k in enumerate(names)})
+    _, R, t, rv, shape = best  # the steps' best (the last one may have overshot)
     pose = body.pose_tensor(rv.detach())
     V_fit, T_fit = body.exact(shape, pose)
     V_st, T_st = body.exact(shape, body.base)
