@@ -73,6 +73,8 @@ BAD = [  # (arguments; "{scan}", "{out}", "{file}", "{dir}" filled in), words of
     (["edit", "{scan}", "-o", "{out}", "--latent", "x=1"], ["INDEX=VALUE"]),
     (["edit", "{scan}", "-o", "{out}", "--waist", "abc"], ["--waist"]),
     (["edit", "{scan}", "-o", "{out}", "--hold", "some"], ["hold policy"]),
+    (["fit", "{scan}", "-o", "{out}", "--pose", "sitting"], ["--pose", "standing, keep"]),
+    (["edit", "{scan}", "-o", "{out}", "--waist", "-0.01", "--pose", "x"], ["--pose"]),
 ]
 
 
@@ -235,6 +237,8 @@ def test_fit_command_writes_layers_bones_and_summary(tmp_path, scan_file):
     doc = json.loads((tmp_path / "f.json").read_text())
     assert SUMMARY_KEYS <= set(doc) and len(doc["latent"]) == 103
     assert doc["intersections"] == 0 and doc["skin_mae_mm"] < 5.0
+    # --pose standing (the default): a body already standing has little pose to remove
+    assert doc["pose"]["pose_difference_deg"] and doc["seconds_by_step"]["pose"] > 0
     err = doc["fit_error_mm"]
     assert set(err) == {"all", "outside_e", "torso", "arms", "legs"} and err["outside_e"] < 5.0
     q = doc["quality"]
@@ -246,7 +250,8 @@ def test_fit_command_writes_layers_bones_and_summary(tmp_path, scan_file):
 
 def test_edit_command_meets_the_request(tmp_path, scan_file):
     res = run("edit", scan_file, "--arm-length", "-0.038", "--target", "waist=0.75",
-              "-o", tmp_path / "o", "--json", tmp_path / "e.json", "--method", "paper")
+              "-o", tmp_path / "o", "--json", tmp_path / "e.json", "--method", "paper",
+              "--pose", "keep")
     assert res.returncode == 0, res.stderr
     doc = json.loads((tmp_path / "e.json").read_text())
     assert SUMMARY_KEYS <= set(doc)

@@ -242,3 +242,25 @@ def test_pipeline_fit_reports_region_errors_and_quality(model, person):
     first = next(pipe.samples(300, seed=1))
     assert np.allclose(first.code, model.sample(256, seed=1)[0])
     assert first.quality["passed"] and first.fit_errors_mm is None
+
+
+@pytest.mark.slow
+def test_unposing_removes_an_arm_pose_difference(model):
+    """Arms 20 degrees wider than the population's: fitted as they stand the arms are cm off;
+    fitted in the standing pose and put back (``unpose``) the error outside E halves."""
+    from tailorme.population.anny import AnnyPopulation, PopulationConfig, sample_parameters
+    from tailorme.population.pose import pose_names
+    from tailorme.shape.pipeline import Pipeline
+
+    t = model.template
+    p = sample_parameters(PopulationConfig(sex=model.sex, n=1, seed=11))
+    sk = {**p["skeletal"], **{k: np.full(1, 20.0 if k.startswith("pose_arm_abduction") else 0.0)
+                              for k in pose_names()}}
+    skin = AnnyPopulation(t, model.sex).layers(sk, p["soft"])[0].skin
+    keep = Pipeline(model).fit(skin)
+    standing = Pipeline(model, unpose=True).fit(skin)
+    assert keep.fit_errors_mm["arms"] > 20.0
+    assert standing.fit_errors_mm["outside_e"] < 0.6 * keep.fit_errors_mm["outside_e"]
+    assert standing.fit_errors_mm["arms"] < 10.0
+    assert standing.post.intersections == 0 and standing.post.wrap_outside == 0
+    assert max(standing.pose["pose_difference_deg"].values()) > 10.0

@@ -31,7 +31,8 @@ from ..core.sex import Sex
 from ..errors import InvalidInputError
 from . import cli_learn, cli_register, runner
 from .view import view_cmd
-from .options import (ALLOW_POOR, COLL, DEVICE, FORMAT, JSON, METHOD, MODEL, NO_REGISTER, SEX,
+from .options import (ALLOW_POOR, COLL, DEVICE, FORMAT, JSON, METHOD, MODEL, NO_REGISTER, POSE,
+                      POSES, SEX,
                       Progress, check_choice, check_device, check_disk, check_format,
                       check_output_dir, check_output_file, check_range)
 
@@ -64,6 +65,12 @@ def _load_scan(path: Path, template, sex: Sex | None = None, register: bool = Fa
     return scan.skin, scan.report
 
 
+def _unpose(pose: str, report: dict) -> bool:
+    """Whether to fit in the standing pose: ``--pose standing`` on a scan in template
+    topology (a registered scan is in the standing pose already)."""
+    return pose == "standing" and not report.get("registered", False)
+
+
 def _card(model: Optional[Path], sex: Sex):
     """The model's card (names, statistics, ranges), read without loading the network."""
     from ..shape.card import ModelCard
@@ -74,7 +81,8 @@ def _card(model: Optional[Path], sex: Sex):
     return card
 
 
-def _pipeline(card, device: str, method: str, collisions: str, bones: bool = True, edit=None):
+def _pipeline(card, device: str, method: str, collisions: str, bones: bool = True, edit=None,
+              unpose: bool = False):
     from ..core.template import load_template
     from ..shape.fit import FitConfig
     from ..shape.model import TailorMe
@@ -89,7 +97,7 @@ def _pipeline(card, device: str, method: str, collisions: str, bones: bool = Tru
     m = TailorMe.load(card.path, load_template(), device=device)
     return Pipeline(m, FitConfig(method=method),
                     PostConfig(collision=POST_COLLISION.replace(mode=collisions), bones=bones),
-                    edit)
+                    edit, unpose=unpose)
 
 
 def _write_outcome(out: Path, stem: str, oc, template, fmt: str) -> list[Path]:
@@ -214,18 +222,19 @@ def fit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolog
             sex: Sex = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
             fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
             collisions: str = COLL, allow_poor: bool = ALLOW_POOR,
-            no_register: bool = NO_REGISTER):
+            no_register: bool = NO_REGISTER, pose: str = POSE):
     """Fit the model to a skin: its skeleton wrap, bones and measurements."""
     from ..core.measure import format_table
     from ..core.template import load_template
 
     t0 = time.perf_counter()
     _check_common(out, fmt, json_path, method, collisions, device)
+    check_choice(pose, POSES, "--pose")
     card = _card(model, sex)
     scan, report = _load_scan(skin, load_template(), sex, not no_register)
     with Progress() as prog:
         prog.stage("loading the model")
-        pipe = _pipeline(card, device, method, collisions)
+        pipe = _pipeline(card, device, method, collisions, unpose=_unpose(pose, report))
     oc = _run_job(pipe, lambda p: pipe.fit(scan, progress=p), skin.name)
     typer.echo(f"fit: skin MAE {oc.skin_mae_mm:.2f} mm ({oc.fit_errors_mm['outside_e']:.2f} mm "
                f"outside E) in {oc.seconds['fit']:.2f} s; post-processing "
@@ -275,7 +284,7 @@ def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolo
              sex: Sex = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
              fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
              collisions: str = COLL, allow_poor: bool = ALLOW_POOR,
-             no_register: bool = NO_REGISTER):
+             no_register: bool = NO_REGISTER, pose: str = POSE):
     """Fit a skin, change measurements locally (delta manipulation), post-process, export."""
     from ..core.measure import format_table
     from ..core.template import load_template
@@ -284,6 +293,7 @@ def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolo
     t0 = time.perf_counter()
     _check_common(out, fmt, json_path, method, collisions, device)
     check_choice(hold, HOLDS, "hold policy")
+    check_choice(pose, POSES, "--pose")
     changes = {k: v for k, v in (("torso_length", torso_length), ("arm_length", arm_length),
                                  ("leg_length", leg_length), ("chest", chest), ("waist", waist),
                                  ("abdomen", abdomen), ("hip", hip)) if v is not None}
@@ -298,7 +308,8 @@ def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolo
     with Progress() as prog:
         prog.stage("loading the model")
         pipe = _pipeline(card, device, method, collisions, edit=EditConfig(hold=hold,
-                                                                            local=local))
+                                                                            local=local),
+                         unpose=_unpose(pose, report))
     oc = _run_job(pipe, lambda p: pipe.edit(scan, request, progress=p), skin.name)
     typer.echo(f"fit {oc.seconds['fit']:.2f} s (skin MAE {oc.skin_mae_mm:.2f} mm), edit "
                f"{oc.seconds['edit']:.2f} s, post-processing {oc.seconds['post']:.2f} s, "

@@ -91,6 +91,7 @@ class Outcome:
     seconds: dict = field(default_factory=dict)
     fit_errors_mm: dict | None = None  # fit_errors_mm(): all, outside_e, torso, arms, legs
     notes: tuple[str, ...] = ()        # bounds that ended a step (fit / edit), one line each
+    pose: dict | None = None           # the pose difference removed (``unpose``), per joint
 
     @property
     def layers(self) -> Layers:
@@ -112,11 +113,18 @@ class Outcome:
             "seconds": float(sum(self.seconds.values())),
             "seconds_by_step": {k: float(v) for k, v in self.seconds.items()},
             "post_seconds_by_step": {k: float(v) for k, v in self.post.seconds.items()},
+            **({"pose": self.pose} if self.pose is not None else {}),
         }
 
 
-def _fit_notes(res, config: FitConfig) -> list[str]:
+def _fit_notes(res, config: FitConfig, unposed=None) -> list[str]:
     notes = []
+    if unposed is not None:
+        deg = unposed.report.get("pose_difference_deg", {})
+        if deg:
+            worst = max(deg.items(), key=lambda kv: abs(kv[1]))
+            notes.append(f"fitted in the standing pose: the pose difference removed and put back "
+                         f"is up to {abs(worst[1]):.0f} degrees ({worst[0]})")
     if res.stopped == "steps":
         notes.append(f"the fit stopped at its bound of {config.max_steps} steps")
     if res.stopped == "seconds":
@@ -131,11 +139,22 @@ class Pipeline:
     """Fit / edit / sample with one :class:`~tailorme.shape.model.TailorMe` model.
 
     ``progress`` (optional, every job): called with the name of each step as it starts
-    (``"fit"``, ``"edit"``, ``"post"``)."""
+    (``"fit"``, ``"edit"``, ``"post"``; ``"pose"`` with ``unpose``).
+
+    ``unpose`` (ours; paper section 3.1 trains on one standing pose): fit and edit a scan in
+    the model's standing pose and put the result back into the scan's own, where that fits
+    better than the scan as it stands (both are fitted, see :meth:`_fit`). The posable body's
+    pose is fitted to the skin through the template-to-Anny correspondence
+    (:func:`tailorme.register.unpose.unpose_skin`), the skin carried to the standing pose by
+    inverse skinning, fitted (and edited) there, and the decoded skin, the wrap and the edit
+    carried back by the same per-vertex rotations; post-processing and the fit errors are
+    in the scan's pose, against the scan as it was given."""
 
     def __init__(self, model, fit_config: FitConfig | None = None,
-                 post_config: PostConfig | None = None, edit_config: EditConfig | None = None):
+                 post_config: PostConfig | None = None, edit_config: EditConfig | None = None,
+                 unpose: bool = False):
         self.model = model
+        self.unpose = bool(unpose)
         self.fitter = Fitter(model, fit_config)
         self.editor = Editor(model, edit_config)
         self.post = PostProcessor(model.template, model.sex, post_config)
@@ -161,48 +180,97 @@ class Pipeline:
         _ = self.editor.stitcher
         return self
 
+    def _fit(self, skin: np.ndarray, say):
+        """(fit result, the :class:`~tailorme.register.unpose.Unposed` map or None, seconds of
+        the pose step, pose report or None) of one scan.
+
+        With ``unpose`` the scan is fitted both as it stands and in the standing pose, and the
+        fit with the lower mean skin error outside E (in the scan's pose, the fit's own L1
+        objective) is kept: the pose fit can mistake shape the model lacks (a severely obese
+        body, extreme local shape) for pose, and then the plain fit is the better one."""
+        say("fit")
+        keep = self.fitter(skin)
+        if not self.unpose:
+            return keep, None, 0.0, None
+        from ..register.unpose import unpose_skin
+
+        say("pose")
+        t0 = time.perf_counter()
+        u = unpose_skin(np.asarray(skin, dtype=np.float64), self.template, self.model.sex)
+        pose_s = time.perf_counter() - t0
+        say("fit")
+        standing = self.fitter(u.skin)
+        err = {"keep": fit_errors_mm(keep.layers[0].skin, keep.target[0],
+                                     self.template)["outside_e"],
+               "standing": fit_errors_mm(self._in_scan_pose(standing.layers[0], standing,
+                                                            u).skin,
+                                         skin, self.template)["outside_e"]}
+        pick = "standing" if err["standing"] < err["keep"] else "keep"
+        report = {**u.report, "chosen": pick, "fit_error_outside_e_mm": err}
+        return (standing, u, pose_s, report) if pick == "standing" else (keep, None, pose_s,
+                                                                          report)
+
+    def _in_scan_pose(self, layers: Layers, res, u) -> Layers:
+        """Layers in the fitter's frame (``res.target``) -> the frame (and, with ``u``, the
+        pose) of the scan as given."""
+        if u is None:
+            return layers
+        shift = res.translation[0] if res.translation is not None else np.zeros(3)
+        full = layers.full_wrap(self.template, shrink=False) + shift
+        wrap = u.to_posed(full)[self.template.cut_to_full]
+        return Layers(wrap, u.to_posed(layers.skin + shift))
+
     def fit(self, skin: np.ndarray, progress=None) -> Outcome:
         """Fit one scan (23752, 3) m; the output skin is the scan, post-processed."""
         say = progress or (lambda step: None)
         t0 = time.perf_counter()
-        say("fit")
-        res = self.fitter(skin)
+        res, u, pose_s, pose = self._fit(np.asarray(skin), say)
         t1 = time.perf_counter()
-        body = Layers(res.layers[0].wrap, res.target[0])
+        decoded = self._in_scan_pose(res.layers[0], res, u)
+        scan = res.target[0] if u is None else np.asarray(skin, dtype=np.float64)
+        body = Layers(decoded.wrap, scan)
         say("post")
-        post = self.post(body, scan=res.target[0], resolve="wrap")
+        post = self.post(body, scan=scan, resolve="wrap")
         t2 = time.perf_counter()
         before = measure(body, self.template)
-        errors = fit_errors_mm(res.layers[0].skin, res.target[0], self.template)
-        return Outcome(post, res.code[0], before, measure(post.layers, self.template),
-                       float(res.skin_mae_mm[0]), seconds={"fit": t1 - t0, "post": t2 - t1},
-                       fit_errors_mm=errors, notes=tuple(_fit_notes(res, self.fit_config)))
+        errors = fit_errors_mm(decoded.skin, scan, self.template)
+        mae = float(1000.0 * np.abs(decoded.skin - scan).mean())
+        return Outcome(post, res.code[0], before, measure(post.layers, self.template), mae,
+                       seconds={**({"pose": pose_s} if pose else {}),
+                                "fit": t1 - t0 - pose_s, "post": t2 - t1},
+                       fit_errors_mm=errors, notes=tuple(_fit_notes(res, self.fit_config, u)),
+                       pose=pose)
 
     def edit(self, skin: np.ndarray, request: EditRequest, progress=None) -> Outcome:
         """Fit ``skin``, apply ``request`` by delta manipulation, post-process."""
         say = progress or (lambda step: None)
         self.model.card.check_request(request)  # before the fit, not after it
         t0 = time.perf_counter()
-        say("fit")
-        res = self.fitter(skin)
+        res, u, pose_s, pose = self._fit(np.asarray(skin), say)
         t1 = time.perf_counter()
         say("edit")
         ed = self.editor(res.code[0], request, scan=res.target[0], stitch_head=False)
         t2 = time.perf_counter()
         say("post")
-        post = self.post(ed.layers, scan=res.target[0], resolve=self._side(request))
+        scan = res.target[0] if u is None else np.asarray(skin, dtype=np.float64)
+        edited = self._in_scan_pose(ed.layers, res, u)
+        decoded = self._in_scan_pose(res.layers[0], res, u)
+        before = ed.before if u is None else measure(Layers(decoded.wrap, scan), self.template)
+        post = self.post(edited, scan=scan, resolve=self._side(request))
         t3 = time.perf_counter()
-        notes = _fit_notes(res, self.fit_config)
+        notes = _fit_notes(res, self.fit_config, u)
         if ed.stopped in ("iterations", "seconds"):
             bound = (f"{self.edit_config.max_iter} iterations" if ed.stopped == "iterations"
                      else f"{self.edit_config.max_seconds:g} s")
             worst = max(ed.errors_mm.items(), key=lambda kv: abs(kv[1]), default=None)
             off = f" ({worst[0]} off by {worst[1]:+.1f} mm)" if worst else ""
             notes.append(f"the edit stopped at its bound of {bound}{off}")
-        errors = fit_errors_mm(res.layers[0].skin, res.target[0], self.template)
-        return Outcome(post, ed.code, ed.before, measure(post.layers, self.template),
-                       float(res.skin_mae_mm[0]), ed.errors_mm,
-                       {"fit": t1 - t0, "edit": t2 - t1, "post": t3 - t2}, errors, tuple(notes))
+        errors = fit_errors_mm(decoded.skin, scan, self.template)
+        mae = float(1000.0 * np.abs(decoded.skin - scan).mean())
+        return Outcome(post, ed.code, before, measure(post.layers, self.template), mae,
+                       ed.errors_mm, {**({"pose": pose_s} if pose else {}),
+                                      "fit": t1 - t0 - pose_s, "edit": t2 - t1, "post": t3 - t2},
+                       errors, tuple(notes), pose)
 
     def _side(self, request: EditRequest) -> str:
         """Soft tissue only -> keep the wrap, move the skin; else move the wrap."""
