@@ -270,6 +270,20 @@ def _changed_pixels(a: bytes, b: bytes) -> int:
     return int((np.abs(x - y).max(axis=2) > 40).sum())
 
 
+def _picture(page):
+    """The screenshot's layout: before (left) and after side by side, the status line, the
+    display toggles and the measurements down to the waist slider in view (Body folded)."""
+    uid = page.locator("label", has_text=re.compile("^view$")).get_attribute("for")
+    page.locator(f'[id="{uid}"]').click()
+    page.get_by_role("option", name="side by side").click()
+    page.get_by_text("Body", exact=True).click()
+    page.get_by_text("sample a new person").wait_for(state="hidden")  # folded, not folding
+    page.get_by_text("edit a body, its skeleton wrap").evaluate(
+        "e => e.scrollIntoView({block: 'start'})")
+    page.mouse.move(300, 300)
+    time.sleep(3.0)                            # the camera re-aimed, drawn in software
+
+
 def test_browser_slider_mesh_label_export_tabs_upload(chromium, server, tmp_path):
     """Open the page, drag the waist slider, see the body and the label change, export and
     check the files, a second tab keeps its own body, a bad upload is one line."""
@@ -284,15 +298,20 @@ def test_browser_slider_mesh_label_export_tabs_upload(chromium, server, tmp_path
         browser = pw.chromium.launch(executable_path=exe, headless=True, args=[
             "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
         try:
-            ctx = browser.new_context(viewport={"width": 1280, "height": 760},
+            ctx = browser.new_context(viewport={"width": 1280, "height": 960},
                                       accept_downloads=True)
+            # a shared 2-core machine drawing in software can take seconds per frame, and a
+            # page screenshot waits for one
+            ctx.set_default_timeout(180_000)
             page = ctx.new_page()
             page.goto(server.url)
-            page.get_by_text("sampled female, seed 0").wait_for(timeout=90_000)
+            page.get_by_text("sampled female, seed 0").wait_for()
             _close_notifications(page)
-            canvas = page.locator("canvas").first
+            # the canvas's box, shot by the page: an element's own screenshot waits for two
+            # equal animation frames, which a loaded machine drawing in software may not give
+            clip = page.locator("canvas").first.bounding_box()
             time.sleep(1.0)
-            before_png, waist0 = canvas.screenshot(), _readout(page, "waist")
+            before_png, waist0 = page.screenshot(clip=clip), _readout(page, "waist")
 
             thumb = _slider(page, "waist")
             # scrolled by the page itself: Playwright's own scroll waits for the software-
@@ -308,7 +327,7 @@ def test_browser_slider_mesh_label_export_tabs_upload(chromium, server, tmp_path
             page.mouse.up()
             target = float(thumb.get_attribute("aria-valuenow"))
             assert target < waist0 - 2.0
-            end = time.monotonic() + 120           # released: full edit + post-processing
+            end = time.monotonic() + 300           # released: full edit + post-processing
             while time.monotonic() < end:
                 status = page.locator("p", has_text="edited value").count()
                 if (status and page.get_by_text("preview: release").count() == 0
@@ -320,12 +339,13 @@ def test_browser_slider_mesh_label_export_tabs_upload(chromium, server, tmp_path
             assert page.get_by_text("0 intersections").count() == 1
             page.mouse.move(300, 300)              # no slider hint in the picture
             time.sleep(1.0)
-            after_png = canvas.screenshot()
+            after_png = page.screenshot(clip=clip)
             assert _changed_pixels(before_png, after_png) > 300   # the body on screen changed
+            _picture(page)
             page.screenshot(path=str(out / "editor.png"))
             print(f"screenshot: {out / 'editor.png'}")
 
-            with page.expect_download(timeout=60_000) as dl:
+            with page.expect_download() as dl:
                 page.get_by_text("export skin, wrap, bones + JSON").click()
             with zipfile.ZipFile(dl.value.path()) as z:
                 names = sorted(z.namelist())
@@ -339,13 +359,12 @@ def test_browser_slider_mesh_label_export_tabs_upload(chromium, server, tmp_path
 
             tab2 = ctx.new_page()                   # a second tab: its own body
             tab2.goto(server.url)
-            tab2.get_by_text("step 1/1").wait_for(timeout=90_000)
+            tab2.get_by_text("step 1/1").wait_for()
             assert abs(_readout(tab2, "waist") - waist0) < 0.05
             tab2.locator("input[type=file]").set_input_files(files=[{
                 "name": "broken.obj", "mimeType": "text/plain",
                 "buffer": b"v 0 0 0\nv 1 0 0\nf 1 2 3\n"}])
-            tab2.get_by_text(re.compile(r"tailorme: error: .*broken\.obj")).first.wait_for(
-                timeout=60_000)
+            tab2.get_by_text(re.compile(r"tailorme: error: .*broken\.obj")).first.wait_for()
             assert abs(_readout(page, "waist") - target) < 0.35   # tab 1 untouched
             assert server.alive()
         finally:

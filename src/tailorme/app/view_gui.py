@@ -36,6 +36,9 @@ RELEASE_S = 0.5
 RANGE_SD = 3.0
 #: Offset of the "before" body in side-by-side view per camera (to the screen's left), metres.
 SIDE_BY_SIDE = {"front": (-1.3, 0.0, 0.0), "side": (0.0, 0.0, 0.9)}
+#: The screen's right per camera preset, and how far (m) side by side aims to the right of the
+#: bodies' middle: the control panel covers the right quarter of a 1280 px window.
+SCREEN_RIGHT, PANEL_M = {"front": (1.0, 0.0, 0.0), "side": (0.0, 0.0, -1.0)}, 0.35
 COLORS = {"skin": (228, 186, 160), "wrap": (196, 72, 62), "bones": (236, 230, 208)}
 #: Camera presets (position, look-at), metres; the body faces +z, +y up, vertical FOV below.
 CAMERAS = {"front": ((0.0, 0.95, 2.9), (0.0, 0.88, 0.0)),
@@ -359,7 +362,7 @@ class ClientView:
         self._apply_visibility()
         pos, look = (np.array(v) for v in CAMERAS[name])
         if self.mode.value == "side by side":
-            shift = 0.5 * np.array(SIDE_BY_SIDE[name])
+            shift = 0.5 * np.array(SIDE_BY_SIDE[name]) + PANEL_M * np.array(SCREEN_RIGHT[name])
             pos, look = pos * 1.3 + shift, look + shift
         cam = self.client.camera
         cam.up_direction = (0.0, 1.0, 0.0)
