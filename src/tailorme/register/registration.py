@@ -44,7 +44,7 @@ from ..mesh.geometry import face_normals, vertex_normals
 from ..mesh.nricp import nricp
 from ..population.correspondence import placement_map, template_to_anny, to_template
 from .body import fit_body, posable_body
-from .unpose import standing_map
+from .unpose import fit_pose_to_skin, standing_map
 from .frontend import axis_name, orient_normals, prepare
 
 #: Non-rigid ICP stages (membrane weight, iterations, max pair distance m) from the body fit.
@@ -57,6 +57,9 @@ E_NEAR = 0.006
 #: within :data:`HUMAN_NEAR`, and the scan this share of the body.
 HUMAN_SHARE = 0.75
 HUMAN_NEAR = 0.02
+#: Whether the pose removed is refitted to the registered skin (through the known
+#: correspondence) instead of the closest-point body fit's.
+REFIT_POSE = False
 #: Above this confidence of the front end's facing (the feet's asymmetry about the ankles) the
 #: body fit does not try the body turned round (its chamfer test can prefer a turned body
 #: whose arms are posed wrongly).
@@ -222,7 +225,9 @@ def register_scan(source, template: Template, sex: str, *, name: str = "scan", s
     lap("nricp")
 
     # back to the standing pose: the displacement off the body, by the skinning rotations
-    standing = standing_map(body, fit).to_standing(S)
+    # (REFIT_POSE: the pose refitted to the registered skin itself, known correspondence)
+    pose_fit = fit_pose_to_skin(body, S, template) if REFIT_POSE else fit
+    standing = standing_map(body, pose_fit).to_standing(S)
     skin, align = align_skin(standing, template, name=name)
     lap("standing_pose")
 
@@ -254,7 +259,7 @@ def register_scan(source, template: Template, sex: str, *, name: str = "scan", s
         "facing_axis": axis_name(facing), "facing_vector": facing.round(6).tolist(),
         "height_m": round(float(np.ptp(skin[:, 1])), 4),
         "transform": transform.round(9).tolist(),
-        "pose_difference_deg": fit.report["pose_difference_deg"],
+        "pose_difference_deg": pose_fit.report["pose_difference_deg"],
         "body_shape": fit.report["shape"],
         "facing_turned_by_fit": fit.report["facing_turned"],
         "excluded_region": e_report,
