@@ -74,6 +74,9 @@ BAD = [  # (arguments; "{scan}", "{out}", "{file}", "{dir}" filled in), words of
     (["edit", "{scan}", "-o", "{out}", "--waist", "abc"], ["--waist"]),
     (["edit", "{scan}", "-o", "{out}", "--hold", "some"], ["hold policy"]),
     (["fit", "{scan}", "-o", "{out}", "--pose", "sitting"], ["--pose", "standing, keep"]),
+    # root may write anywhere by the permission bits; /proc still takes no file
+    (["fit", "{scan}", "-o", "/proc/tailorme-out"], ["cannot write in /proc"]),
+    (["fit", "{scan}", "-o", "{out}", "--json", "/proc/tailorme.json"], ["cannot write in /proc"]),
     (["edit", "{scan}", "-o", "{out}", "--waist", "-0.01", "--pose", "x"], ["--pose"]),
 ]
 

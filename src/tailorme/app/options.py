@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import typer
@@ -89,14 +90,26 @@ def _existing_ancestor(path: Path, flag: str) -> Path:
     return p
 
 
+def _check_writable(base: Path, path: Path, flag: str) -> None:
+    """One line unless a file can be made in ``base``: by a probe file, made and removed at
+    once, because permission bits say nothing for root or for /proc-like file systems."""
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise InvalidInputError(f"{flag} {path}: {base} is not writable")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".tailorme-probe-", dir=base)
+    except OSError as exc:
+        raise InvalidInputError(f"{flag} {path}: cannot write in {base} "
+                                f"({exc.strerror or exc})") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
 def check_output_dir(path: Path, flag: str = "-o") -> Path:
     """``path`` is a writable folder or can be made one; nothing is created here."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InvalidInputError(f"{flag} {path}: exists and is not a folder")
-    base = _existing_ancestor(path, flag)
-    if not os.access(base, os.W_OK | os.X_OK):
-        raise InvalidInputError(f"{flag} {path}: {base} is not writable")
+    _check_writable(_existing_ancestor(path, flag), path, flag)
     OUTPUTS.add(path)
     return path
 
@@ -110,9 +123,7 @@ def check_output_file(path: Path | None, flag: str = "--json") -> Path | None:
         raise InvalidInputError(f"{flag} {path}: is a folder, expected a file name")
     if path.exists() and not os.access(path, os.W_OK):
         raise InvalidInputError(f"{flag} {path}: the file is not writable")
-    base = _existing_ancestor(path.parent, flag)
-    if not os.access(base, os.W_OK | os.X_OK):
-        raise InvalidInputError(f"{flag} {path}: {base} is not writable")
+    _check_writable(_existing_ancestor(path.parent, flag), path, flag)
     OUTPUTS.add(path.parent)
     return path
 
