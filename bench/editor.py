@@ -22,7 +22,10 @@ Two ways, both with the project's own code:
   1 px at a time and waits for the mesh of each move before the next (one update in flight);
   latency = input event -> mesh received / drawn. Release: mouse up (and the last move) ->
   the status line of the committed body drawn. Chromium renders in software (SwiftShader) on
-  the same cores, so these figures include its drawing.
+  the same cores, so these figures include its drawing. The protocol holds only while a round
+  trip stays under RELEASE_S: longer, and the tab commits between two moves (such moves are
+  counted in ``drag_disturbed`` and left out, but a commit's mesh can still be taken for the
+  next move's: a negative minimum shows it).
 
 The machine is shared: the JSON records the 1-minute load average and the cores other
 processes kept busy (``foreign_cores``) beside each figure.
