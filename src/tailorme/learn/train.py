@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..core.sex import Sex
 from . import checkpoint as ckpt
 from ..errors import InvalidInputError, TailorMeError
 from .latent import quadruplet_loss
@@ -92,9 +93,7 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """The config with the paper's values filled in; every setting checked (one line)."""
-        if self.sex not in SEX_DEFAULTS:
-            raise InvalidInputError(f"unknown sex {self.sex!r} (use male or female)")
-        d = SEX_DEFAULTS[self.sex]
+        d = SEX_DEFAULTS[Sex.parse(self.sex).value]
         out = replace(self, **{k: d[k] for k in d if getattr(self, k) is None})
         for name, low in (("epochs", 1), ("quads_per_batch", 1), ("steps_per_epoch", 1),
                           ("max_steps", 1), ("checkpoint_every", 1), ("num_workers", 0),

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..core.sex import Sex
 from ..mesh.geometry import vertex_normals
 from ..core.layers import Layers
 from ..core.template import Template
@@ -172,8 +173,7 @@ def sample_parameters(config: PopulationConfig) -> dict[str, dict[str, np.ndarra
 
     from .correspondence import anny_model
 
-    if config.sex not in ("male", "female"):
-        raise ValueError(f"unknown sex {config.sex!r}")
+    Sex.parse(config.sex)
     if config.sampling != "open-v1":
         from .calibrate import RECIPES, sample_real_v2
 

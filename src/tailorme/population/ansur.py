@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..core.sex import Sex
 from ..errors import InvalidInputError, TailorMeError
 
 #: Quantity -> (ANSUR columns summed, factor to metres / kg / years); bmi is derived.
@@ -66,8 +67,7 @@ class Ansur:
 
 def load_ansur(sex: str, folder: str | os.PathLike | None = None) -> Ansur:
     """Read ``ansur2_{sex}.csv`` (rows with a missing or non-positive value are dropped)."""
-    if sex not in ("male", "female"):
-        raise InvalidInputError(f"unknown sex {sex!r} (use 'male' or 'female')")
+    sex = Sex.parse(sex).value
     path = Path(folder or ansur_dir()) / f"ansur2_{sex}.csv"
     if not path.is_file():
         raise TailorMeError(f"ANSUR II table {path} not found (set $TAILORME_ANSUR)")

@@ -55,7 +55,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InvalidInputError, TailorMeError
+from ..core.sex import Sex
+from ..errors import TailorMeError
 from .ansur import load_ansur
 from .pose import draw_pose, pose_names
 
@@ -350,8 +351,7 @@ def sample_real_v2(sex: str, n: int, seed: int, scale: float = 1.0, calibration=
     subject, its target quantities (metres / kg), ``age`` (years) and ``tail`` (1 for a tail
     subject).
     """
-    if sex not in ("male", "female"):
-        raise InvalidInputError(f"unknown sex {sex!r} (use 'male' or 'female')")
+    sex = Sex.parse(sex).value
     cal = calibration or load_calibration(sex)
     ansur, tails = load_ansur(sex), tail_model(sex)
     streams = [np.random.default_rng([seed, k, 2]) for k in range(start, start + n)]

@@ -30,6 +30,7 @@ from typing import Iterable
 
 import numpy as np
 
+from ..core.sex import Sex
 from ..cache import input_key
 from ..errors import InvalidInputError, TailorMeError
 from ..core.io import MESH_SUFFIXES, write_mesh, write_text_atomic
@@ -38,7 +39,6 @@ from ..core.meshio import load_skin, load_wrap
 from ..core.template import Template
 
 SPLITS = ("train", "val", "test")
-SEXES = ("male", "female")
 #: The manifest of a population folder and its format name.
 MANIFEST = "population.json"
 FOLDER_FORMAT = "tailorme-population/1"
@@ -325,8 +325,9 @@ def load_folder(folder: str | os.PathLike, template: Template, sex: str | None =
             f"{folder}: unfinished population build ({len(doc.get('subjects', []))} of "
             f"{doc.get('n')} subjects); rerun the same `tailorme population build` to finish it")
     sex = sex or doc.get("sex")
-    if sex not in SEXES:
+    if sex is None:
         raise InvalidInputError(f"{folder}: sex unknown (pass --sex male|female)")
+    sex = Sex.parse(sex).value
     # the pairs found, and those the manifest lists (reported if their files are missing)
     ids = sorted({p.name.rsplit("_skin", 1)[0] for p in folder.iterdir()
                   if p.suffix.lower() in MESH_SUFFIXES and p.stem.endswith("_skin")}
