@@ -1,10 +1,8 @@
 """The CLI, run as a user runs it: a subprocess of the installed entry point."""
 
 import json
-import os
 import signal
 import subprocess
-import sys
 import time
 
 import numpy as np
@@ -12,23 +10,7 @@ import pytest
 
 from tailorme.core.io import read_mesh, write_mesh
 
-CLI = [sys.executable, "-m", "tailorme.app.cli"]
-
-
-def run(*args, env=None, cwd=None):
-    e = dict(os.environ)
-    e.update(env or {})
-    return subprocess.run([*CLI, *map(str, args)],
-                          capture_output=True, text=True, env=e, cwd=cwd, timeout=300)
-
-
-def one_line_error(res, *words):
-    assert res.returncode == 2, res.stderr
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("tailorme: error:"), res.stderr
-    for w in words:
-        assert w in lines[0], lines[0]
-    assert "Traceback" not in res.stderr
+from cli_run import CLI, one_line_error, run
 
 
 # --------------------------------------------------------------------------------------------

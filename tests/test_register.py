@@ -10,7 +10,6 @@ raw scan are slow tests.
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -24,9 +23,15 @@ from tailorme.errors import InvalidInputError  # noqa: E402
 from tailorme.register.frontend import prepare  # noqa: E402
 from tailorme.register.synthetic import synthetic_scan  # noqa: E402
 
-CLI = [sys.executable, "-m", "tailorme.app.cli"]
+from cli_run import one_line_error  # noqa: E402
+from cli_run import run as run_cli  # noqa: E402
+
 CORR_CACHE = Path.home() / ".cache" / "tailorme"
 UNITS = {"m": 1.0, "cm": 100.0, "mm": 1000.0}
+
+
+def run(*args, timeout=600):
+    return run_cli(*args, timeout=timeout)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -35,19 +40,6 @@ def _corr_cache():
     mp.setenv("TAILORME_CORR_CACHE", str(CORR_CACHE))
     yield
     mp.undo()
-
-
-def run(*args, timeout=600):
-    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout)
-
-
-def one_line_error(res, *words):
-    assert res.returncode == 2, (res.returncode, res.stderr)
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("tailorme: error:"), res.stderr
-    for w in words:
-        assert w in lines[0], lines[0]
 
 
 @pytest.fixture(scope="module")

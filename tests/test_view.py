@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-CLI = [sys.executable, "-m", "tailorme.app.cli"]
+from cli_run import CLI, one_line_error  # noqa: E402
+from cli_run import run as run_cli  # noqa: E402
 pytest.importorskip("viser", reason="tailorme view needs viser (pip install 'tailorme[view]')")
 
 
@@ -38,16 +39,7 @@ def free_port() -> int:
 
 
 def run(*args, timeout=120):
-    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True,
-                          timeout=timeout)
-
-
-def one_line_error(res, *words):
-    assert res.returncode == 2, (res.returncode, res.stderr)
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("tailorme: error:"), res.stderr
-    for w in words:
-        assert w in lines[0], lines[0]
+    return run_cli(*args, timeout=timeout)
 
 
 # --------------------------------------------------------------------------------------------
