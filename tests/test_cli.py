@@ -297,7 +297,7 @@ def test_quality_gate_exit_3_unless_allowed(tmp_path, template, scan_file):
     wide = read_mesh(scan_file).vertices * [1.25, 1.0, 1.25]
     path = write_mesh(tmp_path / "wide.ply", wide, template.skin_faces)
     res = run("fit", path, "-o", tmp_path / "o", "--json", tmp_path / "f.json",
-              "--format", "ply")
+              "--format", "ply", "--pose", "keep")
     assert res.returncode == 3, res.stderr
     warn = [ln for ln in res.stderr.splitlines() if ln.startswith("tailorme: warning:")]
     assert len(warn) == 1 and "mm exceeds 10 mm" in warn[0] and "exit code 3" in warn[0]
@@ -305,7 +305,8 @@ def test_quality_gate_exit_3_unless_allowed(tmp_path, template, scan_file):
     assert doc["quality"]["passed"] is False
     assert doc["quality"]["figures"]["fit_error_outside_e_mm"] > 10.0
     assert (tmp_path / "o" / "fit_wrap.ply").is_file()  # written all the same
-    res = run("fit", path, "-o", tmp_path / "o2", "--allow-poor-fit", "--format", "ply")
+    res = run("fit", path, "-o", tmp_path / "o2", "--allow-poor-fit", "--format", "ply",
+              "--pose", "keep")
     assert res.returncode == 0 and "tailorme: warning:" in res.stderr, res.stderr
 
 
