@@ -79,6 +79,15 @@ class _Param(NamedTuple):
     bounds: tuple
 
 
+def group_angles_deg(groups, rotvecs: np.ndarray) -> dict[str, float]:
+    """The largest rotation angle (degrees, 2 decimals) per joint group of ``rotvecs`` (k, 3),
+    ``groups`` (k,) naming each one's group: the pose difference a fit found."""
+    angles: dict[str, float] = {}
+    for g, a in zip(groups, np.degrees(np.linalg.norm(rotvecs, axis=1))):
+        angles[g] = round(max(angles.get(g, 0.0), float(a)), 2)
+    return angles
+
+
 def rotvec_matrix(rv: torch.Tensor) -> torch.Tensor:
     """(..., 3) rotation vectors -> (..., 3, 3) rotation matrices."""
     import roma
@@ -531,9 +540,7 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
     V_fit, T_fit = body.exact(shape, pose)
     V_st, T_st = body.exact(shape, body.base)
     rvn = rv.double().numpy()
-    angles = {}
-    for g, a in zip(body.group_of, np.degrees(np.linalg.norm(rvn, axis=1))):
-        angles[g] = round(max(angles.get(g, 0.0), float(a)), 2)
+    angles = group_angles_deg(body.group_of, rvn)
     report = {"shape": {k: round(v, 4) for k, v in body.anny_values(shape).items()},
               "facing_turned": yaw0 != 0.0, "facing_chamfer": scores,
               "pose_difference_deg": angles, "loss_per_round": history,

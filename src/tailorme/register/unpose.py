@@ -25,7 +25,7 @@ from ..mesh.geometry import vertex_normals
 from ..population.correspondence import (anny_to_template, placement_map, template_to_anny,
                                          to_template)
 from .body import (LOCAL_PRIOR, MAX_STEP, PHEN_PRIOR, PHENOTYPES, POSE_PRIOR, BodyFit, PosableBody,
-                   posable_body, rotvec_matrix, skew, unpose_matrices)
+                   group_angles_deg, posable_body, rotvec_matrix, skew, unpose_matrices)
 
 #: Gauss-Newton steps of :func:`fit_pose_to_skin`.
 POSE_STEPS = 10
@@ -171,9 +171,7 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
     V_fit, T_fit = body.exact(shape, pose)
     V_st, T_st = body.exact(shape, body.base)
     rvn = rv.double().numpy()
-    angles = {}
-    for gname, ang in zip(body.group_of, np.degrees(np.linalg.norm(rvn, axis=1))):
-        angles[gname] = round(max(angles.get(gname, 0.0), float(ang)), 2)
+    angles = group_angles_deg(body.group_of, rvn)
     report = {"pose_difference_deg": angles, "mean_distance_mm_per_step": history,
               "shape": {k: round(v, 4) for k, v in body.anny_values(shape).items()},
               "seconds": round(time.perf_counter() - t_start, 3)}
