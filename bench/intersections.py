@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
+from out_of_population import read_state  # noqa: E402
 from transfer import cpu_snapshot, foreign_cores  # noqa: E402  (one implementation)
 
 warnings.filterwarnings("ignore", message=".*[Ss]parse.*")
@@ -220,15 +221,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     template = load_template()
-    done = {}
-    if a.state and os.path.exists(a.state):
-        for line in Path(a.state).read_text().splitlines():
-            if line.strip():
-                try:
-                    r = json.loads(line)
-                except json.JSONDecodeError:  # a line cut by a kill
-                    continue
-                done[r["key"]] = r
+    done = read_state(a.state)
     log = open(a.state, "a") if a.state else None
     t_all, snap0 = time.perf_counter(), cpu_snapshot()
     res = {"settings": {k: v for k, v in vars(a).items() if k not in ("state", "json")},

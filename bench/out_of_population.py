@@ -161,6 +161,20 @@ def run_case(pipe, template, skin, wrap, noise_mm: float, seed: int) -> dict:
     }
 
 
+def read_state(path) -> dict:
+    """key -> record of the JSON lines in ``path`` (a resumable bench's finished work; None or
+    a missing file: none). A line cut by a kill is skipped."""
+    done = {}
+    if path and os.path.exists(path):
+        for line in Path(path).read_text().splitlines():
+            try:
+                r = json.loads(line)
+                done[r["key"]] = r
+            except (json.JSONDecodeError, KeyError, TypeError):
+                continue
+    return done
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sex", nargs="+", default=["female", "male"])
@@ -183,14 +197,7 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     template = load_template()
-    done = {}
-    if a.state and os.path.exists(a.state):
-        for line in Path(a.state).read_text().splitlines():
-            try:
-                r = json.loads(line)
-                done[r["key"]] = r
-            except (json.JSONDecodeError, KeyError):  # a line cut by a kill
-                continue
+    done = read_state(a.state)
     log = open(a.state, "a") if a.state else None
     t_all = time.perf_counter()
     res = {"settings": {k: v for k, v in vars(a).items() if k not in ("state", "json")},
