@@ -1,20 +1,54 @@
-"""Shared fixtures: the real template (loaded once) and prefactored transfers."""
+"""Shared fixtures: the real template (loaded once) and prefactored transfers.
 
-import numpy as np
-import pytest
+Under pytest-xdist (the default ``-n`` of pyproject.toml) each worker gets its share of the
+cores for torch, numba and OpenMP, set before they are imported, and the subprocesses the CLI
+tests start inherit it: two workers on two cores, each with two threads, would halve both."""
+
+import os
+
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _WORKERS > 1:
+    _share = str(max(1, (os.cpu_count() or 1) // _WORKERS))
+    for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                 "NUMBA_NUM_THREADS"):
+        os.environ.setdefault(_var, _share)
+
+import numpy as np  # noqa: E402 - after the thread settings
+import pytest  # noqa: E402
 
 from tailorme.core.layers import Layers
 from tailorme.core.template import load_template
 
 
 
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one worker per core, at most four (each holds models and caches)."""
+    return max(1, min(4, os.cpu_count() or 1))
+
+
+#: Test files with the largest share of the suite's time, heaviest first: under xdist's
+#: ``--dist loadfile`` (pyproject.toml) they start first, so that no worker is left running a
+#: long file alone at the end.
+HEAVY_FIRST = ("test_cli_fit.py", "test_view.py", "test_cli.py", "test_anny_population.py",
+               "test_inference.py", "test_train.py", "test_register.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _private_cache(tmp_path_factory):
-    """Generated caches of the test session go to a fresh folder (tests their creation)."""
-    import os
-
+    """Generated caches of the test session go to a fresh folder (tests their creation),
+    one for all xdist workers (entries are keyed by content and written atomically, so two
+    workers building one entry at once cost time, never correctness)."""
     old = os.environ.get("TAILORME_CACHE")
-    os.environ["TAILORME_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent / "cache" if os.environ.get("PYTEST_XDIST_WORKER") else None
+    if shared is not None:
+        shared.mkdir(exist_ok=True)
+    os.environ["TAILORME_CACHE"] = str(shared or tmp_path_factory.mktemp("cache"))
     yield
     if old is None:
         os.environ.pop("TAILORME_CACHE", None)

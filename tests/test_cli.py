@@ -1,8 +1,7 @@
-"""The CLI, run as a user runs it: a subprocess of the installed entry point."""
+"""The CLI, run as a user runs it: a subprocess of the installed entry point (usage errors,
+measure, demo, population, evaluate; fit / edit / sample with the shipped model: test_cli_fit.py)."""
 
 import json
-import signal
-import subprocess
 import time
 
 import numpy as np
@@ -10,7 +9,7 @@ import pytest
 
 from tailorme.core.io import read_mesh, write_mesh
 
-from cli_run import CLI, one_line_error, run
+from cli_run import one_line_error, run
 
 
 # --------------------------------------------------------------------------------------------
@@ -90,6 +89,29 @@ def test_os_error_is_one_line(mean_file):
     """The file system refusing a write (here /proc) is one line, not a traceback."""
     res = run("measure", mean_file, "--json", "/proc/tailorme-test.json")
     one_line_error(res)
+
+
+def test_interrupt_inside_a_compiled_kernel_is_an_interruption(capsys):
+    """Ctrl-C landing in a numba dispatcher surfaces as SystemError caused by the interrupt
+    (CI saw 'internal error: SystemError: CPUDispatcher(...)'); it is exit 130, one line."""
+    from tailorme.app.runner import report
+
+    def kernel():
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as exc:
+            raise SystemError("returned a result with an exception set") from exc
+
+    for exc, stopped in [(None, False), (RuntimeError("x"), True)]:
+        try:
+            if exc is None:
+                kernel()
+            raise exc
+        except BaseException as caught:  # noqa: BLE001
+            assert report(caught, debug=False, stopped=stopped) == 130
+        assert capsys.readouterr().err.strip().splitlines() == ["tailorme: interrupted"]
+    assert report(RuntimeError("boom"), debug=False) == 1
+    assert "internal error: RuntimeError: boom" in capsys.readouterr().err
 
 
 def test_demo_writes_meshes_picture_and_table(tmp_path):
@@ -196,132 +218,3 @@ def test_evaluate_bad_checkpoint_is_one_line_exit_2(tmp_path):
     bad = tmp_path / "model.safetensors"
     bad.write_bytes(b"not a checkpoint")
     one_line_error(run("evaluate", bad, "--population", tmp_path), "model.safetensors")
-
-
-# --------------------------------------------------------------------------------------------
-# fit / edit / sample with the shipped model
-
-
-@pytest.fixture(scope="module")
-def scan_file(tmp_path_factory, template):
-    from tailorme.shape.model import TailorMe
-
-    m = TailorMe.load("female", template)
-    skin = m.decode_layers(m.sample(1, seed=2))[0].skin
-    return write_mesh(tmp_path_factory.mktemp("scan") / "scan.ply", skin, template.skin_faces)
-
-
-SUMMARY_KEYS = {"skin_mae_mm", "latent", "measurements_before", "measurements_after",
-                "intersections", "seconds"}
-
-
-def test_fit_command_writes_layers_bones_and_summary(tmp_path, scan_file):
-    res = run("fit", scan_file, "-o", tmp_path / "o", "--json", tmp_path / "f.json",
-              "--format", "glb")
-    assert res.returncode == 0, res.stderr
-    doc = json.loads((tmp_path / "f.json").read_text())
-    assert SUMMARY_KEYS <= set(doc) and len(doc["latent"]) == 103
-    assert doc["intersections"] == 0 and doc["skin_mae_mm"] < 5.0
-    # --pose standing (the default): a body already standing has little pose to remove
-    assert doc["pose"]["pose_difference_deg"] and doc["seconds_by_step"]["pose"] > 0
-    err = doc["fit_error_mm"]
-    assert set(err) == {"all", "outside_e", "torso", "arms", "legs"} and err["outside_e"] < 5.0
-    q = doc["quality"]
-    assert q["passed"] and q["thresholds"]["fit_error_outside_e_mm"] == 10.0
-    assert doc["input"]["path"] == "scan.ply" and len(doc["input"]["transform"]) == 4
-    names = sorted(p.name for p in (tmp_path / "o").iterdir())
-    assert names == ["fit_bones.glb", "fit_skin.glb", "fit_wrap.glb"]
-
-
-def test_edit_command_meets_the_request(tmp_path, scan_file):
-    res = run("edit", scan_file, "--arm-length", "-0.038", "--target", "waist=0.75",
-              "-o", tmp_path / "o", "--json", tmp_path / "e.json", "--method", "paper",
-              "--pose", "keep")
-    assert res.returncode == 0, res.stderr
-    doc = json.loads((tmp_path / "e.json").read_text())
-    assert SUMMARY_KEYS <= set(doc)
-    b, a = doc["measurements_before"], doc["measurements_after"]
-    assert abs(a["arm_length"] - b["arm_length"] + 0.038) < 0.002
-    assert abs(a["waist"] - 0.75) < 0.003  # after post-processing (smoothing, resolve)
-    assert doc["intersections"] == 0
-    assert "before mm" in res.stdout and (tmp_path / "o" / "edit_bones.obj").is_file()
-
-
-def test_sample_command(tmp_path):
-    res = run("sample", "--n", "2", "--seed", "4", "-o", tmp_path / "s", "--json",
-              tmp_path / "s.json", "--no-bones", "--format", "ply")
-    assert res.returncode == 0, res.stderr
-    doc = json.loads((tmp_path / "s.json").read_text())
-    assert doc["n"] == 2 and doc["intersections"] == 0 and len(doc["people"]) == 2
-    assert doc["quality"] == {"passed": True, "failed": 0}
-    assert (tmp_path / "s" / "sample0001_skin.ply").is_file()
-    # each body has its own summary beside its meshes, the one the summary holds
-    one = json.loads((tmp_path / "s" / "sample0001.json").read_text())
-    assert one == doc["people"][1] and one["files"] == ["sample0001_skin.ply",
-                                                        "sample0001_wrap.ply"]
-    assert len(one["latent"]) == 103 and one["quality"]["passed"]
-
-
-def test_sample_interrupted_keeps_the_bodies_written(tmp_path):
-    """Ctrl-C (SIGINT) stops at once: exit 130, one line, every body written so far valid."""
-    out = tmp_path / "s"
-    p = subprocess.Popen([*CLI, "sample", "--n", "50", "-o", str(out), "--no-bones",
-                          "--format", "ply", "--json", str(tmp_path / "s.json")],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        t0 = time.monotonic()
-        while not (out / "sample0000.json").exists():
-            assert p.poll() is None and time.monotonic() - t0 < 240, p.stderr.read()
-            time.sleep(0.05)
-        time.sleep(0.5)  # in the middle of the next body
-        t = time.monotonic()
-        p.send_signal(signal.SIGINT)
-        _, err = p.communicate(timeout=10)
-        assert time.monotonic() - t < 2.0
-    finally:
-        p.kill()
-    assert p.returncode == 130 and err.strip().splitlines() == ["tailorme: interrupted"], err
-    assert not (tmp_path / "s.json").exists()  # the summary is written at the end only
-    names = sorted(q.name for q in out.iterdir())
-    assert not [n for n in names if n.startswith(".")]  # no temporary file left
-    bodies = [n[:-5] for n in names if n.endswith(".json")]
-    assert bodies and bodies[0] == "sample0000"
-    for b in bodies:
-        doc = json.loads((out / f"{b}.json").read_text())
-        for f in doc["files"]:
-            assert read_mesh(out / f).vertices.shape[0] in (23752, 13391)
-
-
-def test_quality_gate_exit_3_unless_allowed(tmp_path, template, scan_file):
-    """A scan far from the model (25 % wider) is written, warned about and exits 3."""
-    wide = read_mesh(scan_file).vertices * [1.25, 1.0, 1.25]
-    path = write_mesh(tmp_path / "wide.ply", wide, template.skin_faces)
-    res = run("fit", path, "-o", tmp_path / "o", "--json", tmp_path / "f.json",
-              "--format", "ply", "--pose", "keep")
-    assert res.returncode == 3, res.stderr
-    warn = [ln for ln in res.stderr.splitlines() if ln.startswith("tailorme: warning:")]
-    assert len(warn) == 1 and "mm exceeds 10 mm" in warn[0] and "exit code 3" in warn[0]
-    doc = json.loads((tmp_path / "f.json").read_text())
-    assert doc["quality"]["passed"] is False
-    assert doc["quality"]["figures"]["fit_error_outside_e_mm"] > 10.0
-    assert (tmp_path / "o" / "fit_wrap.ply").is_file()  # written all the same
-    res = run("fit", path, "-o", tmp_path / "o2", "--allow-poor-fit", "--format", "ply",
-              "--pose", "keep")
-    assert res.returncode == 0 and "tailorme: warning:" in res.stderr, res.stderr
-
-
-def test_fit_and_edit_bad_inputs_exit_2_and_write_nothing(tmp_path, template, mean, scan_file):
-    out = tmp_path / "o"
-    short = write_mesh(tmp_path / "short.off", mean.skin[:-2], np.zeros((0, 3), dtype=int))
-    one_line_error(run("fit", short, "-o", out, "--no-register"), "23750", "23752")
-    nan = mean.skin.copy()
-    nan[3] = np.nan
-    one_line_error(run("fit", write_mesh(tmp_path / "nan.ply", nan, template.skin_faces),
-                       "-o", out), "NaN")
-    mm = write_mesh(tmp_path / "mm.ply", mean.skin * 1000, template.skin_faces)
-    one_line_error(run("edit", mm, "--waist", "-0.05", "-o", out), "millimetres")
-    one_line_error(run("edit", scan_file, "--target", "neck=0.4", "-o", out), "neck")
-    one_line_error(run("edit", scan_file, "-o", out), "nothing to edit")
-    one_line_error(run("fit", scan_file, "-o", out, "--model", tmp_path / "none.safetensors"),
-                   "none.safetensors")
-    assert not out.exists()

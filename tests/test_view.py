@@ -262,9 +262,10 @@ def _changed_pixels(a: bytes, b: bytes) -> int:
     return int((np.abs(x - y).max(axis=2) > 40).sum())
 
 
-def _picture(page):
+def _picture(page, settle: float):
     """The screenshot's layout: before (left) and after side by side, the status line, the
-    display toggles and the measurements down to the waist slider in view (Body folded)."""
+    display toggles and the measurements down to the waist slider in view (Body folded);
+    ``settle`` seconds for the re-aimed camera to be drawn."""
     uid = page.locator("label", has_text=re.compile("^view$")).get_attribute("for")
     page.locator(f'[id="{uid}"]').click()
     page.get_by_role("option", name="side by side").click()
@@ -273,7 +274,7 @@ def _picture(page):
     page.get_by_text("edit a body, its skeleton wrap").evaluate(
         "e => e.scrollIntoView({block: 'start'})")
     page.mouse.move(300, 300)
-    time.sleep(3.0)                            # the camera re-aimed, drawn in software
+    time.sleep(settle)                         # the camera re-aimed, drawn in software
 
 
 def test_browser_slider_mesh_label_export_tabs_upload(chromium, server, tmp_path):
@@ -284,14 +285,17 @@ def test_browser_slider_mesh_label_export_tabs_upload(chromium, server, tmp_path
     from tailorme.core.io import read_mesh
 
     exe = chromium
-    out = Path(os.environ.get("TAILORME_ARTEFACTS") or tmp_path)
+    # TAILORME_ARTEFACTS=docs makes docs/editor.png at full size; otherwise a smaller window,
+    # which software rendering draws in a third of the time
+    artefacts = os.environ.get("TAILORME_ARTEFACTS")
+    out = Path(artefacts or tmp_path)
     out.mkdir(parents=True, exist_ok=True)
+    size = {"width": 1280, "height": 960} if artefacts else {"width": 800, "height": 600}
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=exe, headless=True, args=[
             "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
         try:
-            ctx = browser.new_context(viewport={"width": 1280, "height": 960},
-                                      accept_downloads=True)
+            ctx = browser.new_context(viewport=size, accept_downloads=True)
             # a shared 2-core machine drawing in software can take seconds per frame, and a
             # page screenshot waits for one
             ctx.set_default_timeout(180_000)
@@ -332,10 +336,12 @@ def test_browser_slider_mesh_label_export_tabs_upload(chromium, server, tmp_path
             page.mouse.move(300, 300)              # no slider hint in the picture
             time.sleep(1.0)
             after_png = page.screenshot(clip=clip)
-            assert _changed_pixels(before_png, after_png) > 300   # the body on screen changed
-            _picture(page)
-            page.screenshot(path=str(out / "editor.png"))
-            print(f"screenshot: {out / 'editor.png'}")
+            changed = _changed_pixels(before_png, after_png)
+            assert changed > 300   # the body on screen changed
+            _picture(page, settle=3.0 if artefacts else 0.0)
+            if artefacts:
+                page.screenshot(path=str(out / "editor.png"))
+                print(f"screenshot: {out / 'editor.png'}")
 
             with page.expect_download() as dl:
                 page.get_by_text("export skin, wrap, bones + JSON").click()
@@ -373,7 +379,11 @@ def test_ctrl_c_stops_within_a_second(server):
     rc, seconds, err = server.interrupt()
     assert rc in (0, 130), err
     assert seconds < 2.0, seconds
-    assert "stopped" in err and "Traceback" not in err
+    # the worker's own "stopped" line, or the supervisor's after it killed a worker whose web
+    # server took longer than the grace period to close (CI under load); never a traceback
+    last = err.strip().splitlines()[-1]
+    assert last in ("tailorme view: stopped", "tailorme: interrupted"), err
+    assert "Traceback" not in err and "error" not in err, err
 
 
 @pytest.mark.slow

@@ -107,7 +107,7 @@ def _write_outcome(out: Path, stem: str, oc, template, fmt: str) -> list[Path]:
                        bones=oc.post.bones)
 
 
-def _gate(problems: list[str], allow_poor: bool) -> int:
+def quality_gate(problems: list[str], allow_poor: bool) -> int:
     """Warning lines for a failed quality gate; exit code 3 unless ``allow_poor``."""
     fail = bool(problems) and not allow_poor
     for k, p in enumerate(problems):
@@ -181,7 +181,7 @@ def demo(out: Path = typer.Option(Path("tailorme-demo"), "-o", "--out", help="ou
     skin = _load_scan(scan, template)[0] if scan is not None else None
     res = run_demo(template, out, fmt=fmt, sex=sex.value, scan=skin, method=method,
                    log=typer.echo)
-    return _gate(res.summary["fit"]["quality"]["problems"]
+    return quality_gate(res.summary["fit"]["quality"]["problems"]
                  + res.summary["edit"]["quality"]["problems"], allow_poor)
 
 
@@ -243,7 +243,7 @@ def fit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolog
     files = _write_outcome(out, "fit", oc, pipe.template, fmt)
     summary = {**oc.summary(), "input": report, "model": str(card.path)}
     _finish(summary, files, json_path, t0)
-    return _gate(oc.quality["problems"], allow_poor)
+    return quality_gate(oc.quality["problems"], allow_poor)
 
 
 _MEAS_HELP = "change in metres (within +-4 population SD)"
@@ -318,7 +318,7 @@ def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolo
     files = _write_outcome(out, "edit", oc, pipe.template, fmt)
     summary = {**oc.summary(), "input": report, "model": str(card.path)}
     _finish(summary, files, json_path, t0)
-    return _gate(oc.quality["problems"], allow_poor)
+    return quality_gate(oc.quality["problems"], allow_poor)
 
 
 def _body_bytes(template, fmt: str, bones: bool) -> float:
@@ -405,7 +405,7 @@ def sample_cmd(out: Path = typer.Option(..., "-o", "--out", help="output folder"
     typer.echo(f"wrote {n} people to {out} in {head['wall_seconds']:.1f} s")
     problems = ([f"{len(failed)} of {n} bodies fail the quality gate (first {failed[0]})"]
                 if failed else [])
-    return _gate(problems, allow_poor)
+    return quality_gate(problems, allow_poor)
 
 
 cli_learn.register(app)

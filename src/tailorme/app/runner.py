@@ -52,11 +52,27 @@ def _target_of(filename) -> str:
     return str(filename)
 
 
-def report(exc: BaseException, debug: bool) -> int:
-    """One line for ``exc`` on stderr (a traceback first with ``debug``); the exit code."""
+def interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` is, or was raised while handling, a Ctrl-C: a ``KeyboardInterrupt``
+    raised inside a compiled kernel's dispatcher comes back as a ``SystemError`` whose cause
+    is the interrupt ("returned a result with an exception set")."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:  # bounded: each link visited once
+        if isinstance(exc, (KeyboardInterrupt, typer.Abort)):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def report(exc: BaseException, debug: bool, stopped: bool = False) -> int:
+    """One line for ``exc`` on stderr (a traceback first with ``debug``); the exit code.
+
+    ``stopped``: the process was told to stop (SIGTERM), so whatever it raised is the
+    interruption."""
     if isinstance(exc, typer.Exit):
         return exc.exit_code
-    if isinstance(exc, (KeyboardInterrupt, typer.Abort)):
+    if stopped or interrupted(exc):
         typer.echo("tailorme: interrupted", err=True)
         return 130
     if debug:
@@ -85,14 +101,16 @@ def report(exc: BaseException, debug: bool) -> int:
     return 1
 
 
-def run(app, argv: list[str], debug: bool) -> int:
-    """Run ``app`` on ``argv`` in this process; every error becomes its line and exit code."""
+def run(app, argv: list[str], debug: bool, stopped=lambda: False) -> int:
+    """Run ``app`` on ``argv`` in this process; every error becomes its line and exit code.
+
+    ``stopped()``: whether the process has been told to stop (see :func:`report`)."""
     try:
         rc = app(args=argv, prog_name="tailorme", standalone_mode=False)
     except BaseException as exc:  # noqa: BLE001 - the one place errors become exit codes
         if isinstance(exc, SystemExit):
             raise
-        return report(exc, debug)
+        return report(exc, debug, stopped())
     if rc == 130:  # typer turns KeyboardInterrupt into a silent Exit(130)
         return report(KeyboardInterrupt(), debug)
     return rc if isinstance(rc, int) else 0
@@ -100,6 +118,17 @@ def run(app, argv: list[str], debug: bool) -> int:
 
 def _interrupt_worker(*_):
     raise KeyboardInterrupt
+
+
+class _StopSignal:
+    """SIGTERM handler of the worker: remembers that it came, then interrupts."""
+
+    def __init__(self):
+        self.came = False
+
+    def __call__(self, *_):
+        self.came = True
+        raise KeyboardInterrupt
 
 
 def _reap(pid: int, rd: int) -> int:
@@ -147,10 +176,11 @@ def supervise(app, argv: list[str], debug: bool) -> int:
         os.close(rd)
         OUTPUTS.fd = wr
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, _interrupt_worker)
+        stop = _StopSignal()
+        signal.signal(signal.SIGTERM, stop)
         code = 1
         try:
-            code = run(app, argv, debug)
+            code = run(app, argv, debug, lambda: stop.came)
         except SystemExit as exc:
             code = exc.code if isinstance(exc.code, int) else 1
         finally:
