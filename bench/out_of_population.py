@@ -18,9 +18,11 @@ parameters, resolved beneath every skin they allow) one body per case:
 * ``mean_skin``: the template's mean skin (a CAESAR mean), its true wrap the mean wrap.
 
 Each skin gets 1 mm surface noise (N(0, 1 mm) along the vertex normal), then is fitted as the
-CLI does (``Pipeline.fit``, ``--method`` fast, paper resolve). Reported per case: the fit's skin
-error against the noisy scan (``Outcome.fit_errors_mm``: all, outside E, torso, arms, legs;
-target <= 5 mm mean outside E) and against the clean skin, the wrap error against the true
+CLI does (``Pipeline.fit``, ``--method`` fast, paper resolve, ``--pose`` standing: fitted as it
+stands and in the model's standing pose, the better kept; ``keep``: as it stands only).
+Reported per case: the fit's skin error against the noisy scan (``Outcome.fit_errors_mm``:
+all, outside E, torso, arms, legs; target <= 5 mm mean outside E) and of the decoded fit in
+the scan's pose against the clean skin, which fit was kept, the wrap error against the true
 wrap (mean absolute coordinate error, Eq. 6, and mean vertex distance), and after
 post-processing the crossing triangle pairs and the full wrap's vertices outside the skin (E
 included), recounted independently, and whether the last resort was needed.
@@ -146,9 +148,9 @@ def run_case(pipe, template, skin, wrap, noise_mm: float, seed: int) -> dict:
     return {
         "truth": {"stature_m": float(m["stature"][0]), "bmi": float(m["bmi"][0])},
         "fit_error_mm": oc.fit_errors_mm, "skin_mae_mm": oc.skin_mae_mm,
-        # the decoded skin against the clean (noise-free) skin, outside E
-        "fit_error_vs_clean_mm": fit_errors_mm(pipe.model.decode_layers(oc.code[None])[0].skin,
-                                               skin, t)["outside_e"],
+        # the decoded fit (in the scan's frame and pose) against the clean (noise-free) skin
+        "fit_error_vs_clean_mm": fit_errors_mm(oc.fitted.skin, skin, t)["outside_e"],
+        "pose": oc.pose,
         "wrap_mae_mm": float(1000 * np.abs(out_wrap - wrap).mean()),
         "wrap_mean_dist_mm": float(1000 * np.linalg.norm(out_wrap - wrap, axis=1).mean()),
         "intersections": int(post.intersections), "wrap_outside": int(post.wrap_outside),
@@ -182,6 +184,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--noise-mm", type=float, default=1.0)
     ap.add_argument("--method", default="fast")
+    ap.add_argument("--pose", default="standing", choices=("standing", "keep"),
+                    help="as the CLI's --pose (default standing)")
     ap.add_argument("--state", help="JSON lines of finished cases (resume from it)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
@@ -205,11 +209,12 @@ def main(argv=None) -> int:
     for sex in a.sex:
         pipe = gen = None
         for case in a.cases:
-            key = f"{sex}/{case}/{a.seed}/{a.noise_mm:g}/{a.method}"
+            key = f"{sex}/{case}/{a.seed}/{a.noise_mm:g}/{a.method}/{a.pose}"
             if key not in done:
                 if pipe is None:
                     pipe = Pipeline(TailorMe.load(sex, template), FitConfig(method=a.method),
-                                    PostConfig(collision=POST_COLLISION.replace(mode="paper")))
+                                    PostConfig(collision=POST_COLLISION.replace(mode="paper")),
+                                    unpose=a.pose == "standing")
                     pipe.warm()
                 t0 = time.perf_counter()
                 if case == "mean_skin":
@@ -238,14 +243,15 @@ def main(argv=None) -> int:
     res["wall_s"] = time.perf_counter() - t_all
 
     print(f"{'sex':6} {'case':14} {'BMI':>5} {'outE':>5} {'torso':>5} {'arms':>5} {'legs':>5} "
-          f"{'clean':>5} {'wrap':>5} {'int':>4} {'out':>4} {'LR':>3} {'fit s':>5}")
+          f"{'clean':>5} {'wrap':>5} {'int':>4} {'out':>4} {'LR':>3} {'kept':>8} {'fit s':>5}")
     for r in rows:
         e = r["fit_error_mm"]
         print(f"{r['sex']:6} {r['case']:14} {r['truth']['bmi']:5.1f} {e['outside_e']:5.1f} "
               f"{e['torso']:5.1f} {e['arms']:5.1f} {e['legs']:5.1f} "
               f"{r['fit_error_vs_clean_mm']:5.1f} {r['wrap_mae_mm']:5.1f} "
               f"{r['recount_intersections']:4d} {r['recount_outside']:4d} "
-              f"{'yes' if r['last_resort'] else 'no':>3} {r['seconds']['fit']:5.1f}")
+              f"{'yes' if r['last_resort'] else 'no':>3} "
+              f"{(r.get('pose') or {}).get('chosen', 'keep'):>8} {r['seconds']['fit']:5.1f}")
     print(f"all clean: {res['all_clean']}; fit error <= {TARGET_MM:g} mm outside E: "
           f"{sum(res['fit_target_met'].values())} of {len(rows)}")
     if a.json:

@@ -92,6 +92,7 @@ class Outcome:
     fit_errors_mm: dict | None = None  # fit_errors_mm(): all, outside_e, torso, arms, legs
     notes: tuple[str, ...] = ()        # bounds that ended a step (fit / edit), one line each
     pose: dict | None = None           # the pose difference removed (``unpose``), per joint
+    fitted: Layers | None = None       # the decoded fit, in the scan's frame and pose
 
     @property
     def layers(self) -> Layers:
@@ -239,7 +240,7 @@ class Pipeline:
                        seconds={**({"pose": pose_s} if pose else {}),
                                 "fit": t1 - t0 - pose_s, "post": t2 - t1},
                        fit_errors_mm=errors, notes=tuple(_fit_notes(res, self.fit_config, u)),
-                       pose=pose)
+                       pose=pose, fitted=decoded)
 
     def edit(self, skin: np.ndarray, request: EditRequest, progress=None) -> Outcome:
         """Fit ``skin``, apply ``request`` by delta manipulation, post-process."""
@@ -270,7 +271,7 @@ class Pipeline:
         return Outcome(post, ed.code, before, measure(post.layers, self.template), mae,
                        ed.errors_mm, {**({"pose": pose_s} if pose else {}),
                                       "fit": t1 - t0 - pose_s, "edit": t2 - t1, "post": t3 - t2},
-                       errors, tuple(notes), pose)
+                       errors, tuple(notes), pose, decoded)
 
     def _side(self, request: EditRequest) -> str:
         """Soft tissue only -> keep the wrap, move the skin; else move the wrap."""
