@@ -6,9 +6,24 @@ tests start inherit it: two workers on two cores, each with two threads, would h
 
 import os
 
+
+def cores() -> int:
+    """Cores this process may use: its CPU affinity, capped by a cgroup v2 CPU quota (a
+    container's ``os.cpu_count()`` is the host's)."""
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    try:
+        with open("/sys/fs/cgroup/cpu.max") as f:
+            quota, period = f.read().split()[:2]
+        if quota != "max":
+            n = min(n, max(1, int(quota) // int(period)))
+    except (OSError, ValueError):
+        pass
+    return max(1, n or 1)
+
+
 _WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 if _WORKERS > 1:
-    _share = str(max(1, (os.cpu_count() or 1) // _WORKERS))
+    _share = str(max(1, cores() // _WORKERS))
     for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                  "NUMBA_NUM_THREADS"):
         os.environ.setdefault(_var, _share)
@@ -23,7 +38,7 @@ from tailorme.core.template import load_template
 
 def pytest_xdist_auto_num_workers(config):
     """``-n auto``: one worker per core, at most four (each holds models and caches)."""
-    return max(1, min(4, os.cpu_count() or 1))
+    return min(4, cores())
 
 
 #: Test files with the largest share of the suite's time, heaviest first: under xdist's
