@@ -85,6 +85,17 @@ def test_debug_shows_the_traceback(tmp_path):
     assert res.returncode == 2 and "Traceback" in res.stderr
 
 
+def test_python_dash_m_is_the_same_cli():
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", "tailorme", "fitt"], capture_output=True,
+                         text=True, timeout=60)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert lines[0].startswith("tailorme: error: No such command 'fitt'"), res.stderr
+
+
 def test_os_error_is_one_line(mean_file):
     """The file system refusing a write (here /proc) is one line, not a traceback."""
     res = run("measure", mean_file, "--json", "/proc/tailorme-test.json")
