@@ -359,3 +359,36 @@ def test_nricp_recovers_a_smooth_deformation():
     before, err = np.linalg.norm(X0 - truth, axis=1), np.linalg.norm(X - truth, axis=1)
     assert err.mean() < 0.2 * before.mean() and err.max() < 0.4 * before.max()  # ... near truth
     assert not N.flipped(X, X0, F).any()
+
+
+# --- solvers ------------------------------------------------------------------------------
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        return next(int(ln.split()[1]) / 1024 for ln in f if ln.startswith("VmRSS"))
+
+
+@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/status"), reason="Linux RSS")
+def test_transient_factorisations_keep_memory_flat():
+    """200 factorisations as the resolver makes them (one per iteration, per body) leave RSS
+    flat (cholespy kept ~38 KB of each on this system: +7.6 MB), and solve as "auto" does."""
+    import ctypes
+
+    import scipy.sparse as sp
+
+    from tailorme.mesh.solvers import TRANSIENT, SPDSolver
+
+    n = 70
+    L1 = sp.diags([-1.0, 2.0, -1.0], [-1, 0, 1], shape=(n, n))
+    A = (sp.kronsum(L1, L1) + 0.1 * sp.eye(n * n)).tocsc()
+    b = np.random.default_rng(0).normal(size=(n * n, 3))
+    x = SPDSolver(A, backend=TRANSIENT).solve(b)
+    np.testing.assert_allclose(A @ x, b, atol=1e-9)
+    np.testing.assert_allclose(x, SPDSolver(A).solve(b), atol=1e-9)
+    trim = ctypes.CDLL("libc.so.6").malloc_trim
+    trim(0)
+    before = _rss_mb()
+    for _ in range(200):
+        SPDSolver(A, backend=TRANSIENT).solve(b)
+    trim(0)
+    assert _rss_mb() - before < 2.0

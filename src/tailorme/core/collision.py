@@ -35,7 +35,7 @@ from ..errors import InvalidInputError
 from ..mesh.closest import NearestFaces, closest_on_faces
 from ..mesh.geometry import adjacency, cotan_laplacian, face_normals, vertex_areas, vertex_normals
 from ..mesh.intersect import TriangleGrid, mesh_intersections, winding_number
-from ..mesh.solvers import SPDSolver
+from ..mesh.solvers import TRANSIENT, SPDSolver
 from .layers import Layers, check_points
 from .template import N_SKIN, N_WRAP, Template
 
@@ -304,7 +304,7 @@ class CollisionResolver:
                    else _grow(adj, in_c, self.active_rings)) & ~hard
             a_idx, f_idx = np.flatnonzero(act), np.flatnonzero(~act)
             B_a = B[a_idx]
-            solver = SPDSolver(B_a[:, a_idx] + sp.diags(q[a_idx]))
+            solver = SPDSolver(B_a[:, a_idx] + sp.diags(q[a_idx]), backend=TRANSIENT)
             for _ in range(self.inner):
                 # local step: R_i L x_bar_i with R_i the best rotation onto the current
                 # Laplacian (for one vector: the rest length along the current direction)

@@ -22,7 +22,7 @@ import scipy.sparse as sp
 
 from .closest import NearestFaces
 from .geometry import adjacency, edges, face_normals, vertex_normals
-from .solvers import SPDSolver
+from .solvers import TRANSIENT, SPDSolver
 
 #: (membrane weight alpha, iterations, max pair distance in m) of the non-rigid ICP stages
 SCHEDULE = ((30.0, 8, 0.05), (10.0, 6, 0.04), (3.0, 5, 0.03), (1.0, 5, 0.02), (0.3, 4, 0.015),
@@ -68,7 +68,7 @@ def nricp(X0: np.ndarray, faces: np.ndarray, target: NearestFaces, target_normal
                           & (np.einsum("ij,ij->i", face_normals(X, faces)[gi], cover_normals) > 0.5))
             B = sp.csr_matrix((gb.ravel(), (rows, faces[gi].ravel())), shape=(len(cover), n))
             A = alpha * Lm + sp.diags(wf) + B.T @ sp.diags(wb) @ B
-            X = SPDSolver(A).solve(alpha * LX0 + wf[:, None] * c + B.T @ (wb[:, None] * cover))
+            X = SPDSolver(A, backend=TRANSIENT).solve(alpha * LX0 + wf[:, None] * c + B.T @ (wb[:, None] * cover))
     return X
 
 

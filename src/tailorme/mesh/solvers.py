@@ -1,7 +1,9 @@
 """Prefactored sparse solvers: factorise once, back-substitute many right-hand sides.
 
 :class:`SPDSolver` uses CHOLMOD through ``cholespy`` when it is installed (about twice as fast
-per solve on 2 cores) and SuperLU from scipy otherwise.
+per solve on 2 cores) and SuperLU from scipy otherwise. Factorisations made again and again
+over a process's life (every resolve iteration, every registration step) take
+:data:`TRANSIENT` instead: cholespy keeps about 0.3 MB of every factorisation it has made.
 """
 
 from __future__ import annotations
@@ -15,6 +17,13 @@ try:  # optional accelerator
     from cholespy import CholeskySolverD, MatrixType
 except ImportError:  # pragma: no cover - exercised when cholespy is absent
     CholeskySolverD = None
+
+#: Backend of factorisations made many times per process, each used for a few solves.
+#: cholespy 2.2 does not give back about 0.3 MB of each factorisation (100 factorisations of a
+#: 13,391-unknown wrap system: RSS +31 MB; SuperLU: flat), which made ``tailorme sample`` grow
+#: 0.3 MB per body; SuperLU factors these systems as fast, its slower solves matter only to the
+#: long-lived solvers (the transfer's, the stitcher's), which keep ``"auto"``.
+TRANSIENT = "superlu"
 
 
 class SPDSolver:
