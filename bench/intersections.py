@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from out_of_population import read_state  # noqa: E402
+from out_of_population import keep_record, read_state  # noqa: E402
 from transfer import cpu_snapshot, foreign_cores  # noqa: E402  (one implementation)
 
 warnings.filterwarnings("ignore", message=".*[Ss]parse.*")
@@ -249,10 +249,7 @@ def main(argv=None) -> int:
                     dec = time.perf_counter() - t0
                     r = {"key": key, "decode_s": dec,
                          **one_body(pipe, template, body, None)}
-                    if log:
-                        log.write(json.dumps(r) + "\n")
-                        log.flush()
-                    done[key] = r
+                    keep_record(done, log, r)
                     print(f"{key}: {r['before']} -> {r['after']}, last resort "
                           f"{r['last_resort']}, {r['post_s']:.1f} s", file=sys.stderr, flush=True)
                 if key in done:
@@ -276,10 +273,7 @@ def main(argv=None) -> int:
                     r = {"key": key, "id": sid, **one_body(pipe, template, body, fit.target[0],
                                                            wrap),
                          "fit_s": fit_s, "skin_mae_mm": float(fit.skin_mae_mm[0])}
-                    if log:
-                        log.write(json.dumps(r) + "\n")
-                        log.flush()
-                    done[key] = r
+                    keep_record(done, log, r)
                     print(f"{key} ({sid}): {r['before']} -> {r['after']}, last resort "
                           f"{r['last_resort']}", file=sys.stderr, flush=True)
             recs["fit"] = [done[k] for k in keys if k in done]

@@ -177,6 +177,15 @@ def read_state(path) -> dict:
     return done
 
 
+def keep_record(done: dict, log, r: dict) -> None:
+    """Append record ``r`` to the open state file ``log`` (None: no state) at once, so that a
+    killed run keeps it, and to ``done`` under its key."""
+    if log:
+        log.write(json.dumps(r) + "\n")
+        log.flush()
+    done[r["key"]] = r
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sex", nargs="+", default=["female", "male"])
@@ -227,10 +236,7 @@ def main(argv=None) -> int:
                 make_s = time.perf_counter() - t0
                 r = {"key": key, "sex": sex, "case": case, **note, "make_s": make_s,
                      **run_case(pipe, template, skin, wrap, a.noise_mm, a.seed)}
-                if log:
-                    log.write(json.dumps(r) + "\n")
-                    log.flush()
-                done[key] = r
+                keep_record(done, log, r)
                 print(f"{key}: fit outside E {r['fit_error_mm']['outside_e']:.1f} mm, wrap "
                       f"{r['wrap_mae_mm']:.1f} mm, {r['intersections']} / {r['wrap_outside']}",
                       file=sys.stderr, flush=True)
