@@ -34,8 +34,11 @@ def test_fit_command_writes_layers_bones_and_summary(tmp_path, scan_file):
     doc = json.loads((tmp_path / "f.json").read_text())
     assert SUMMARY_KEYS <= set(doc) and len(doc["latent"]) == 103
     assert doc["intersections"] == 0 and doc["skin_mae_mm"] < 5.0
-    # --pose standing (the default): a body already standing has little pose to remove
-    assert doc["pose"]["pose_difference_deg"] and doc["seconds_by_step"]["pose"] > 0
+    # --pose standing (the default): a body already standing that fits within 5 mm as it
+    # stands skips the pose step (the posed case: test_inference, test_register)
+    assert doc["pose"]["chosen"] == "keep" and "within 5 mm" in doc["pose"]["skipped"]
+    assert doc["pose"]["fit_error_outside_e_mm"]["keep"] == doc["fit_error_mm"]["outside_e"] <= 5.0
+    assert "pose" not in doc["seconds_by_step"]
     err = doc["fit_error_mm"]
     assert set(err) == {"all", "outside_e", "torso", "arms", "legs"} and err["outside_e"] < 5.0
     q = doc["quality"]

@@ -6,7 +6,7 @@ import torch
 
 from tailorme.shape.edit import EditConfig, EditRequest, Editor, leg_skin_vertices
 from tailorme.errors import InvalidInputError
-from tailorme.shape.fit import FitConfig, Fitter
+from tailorme.shape.fit import FitConfig, Fitter, LatentAdam
 from tailorme.core.layers import Layers
 from tailorme.core.template import N_WRAP
 
@@ -67,6 +67,23 @@ def test_batched_fit_equals_single_fits(model, person, fits):
     # float32 batch reductions can flip which residual is the median (translate): ~1e-4
     assert np.allclose(both.code[1], one.code[0], atol=5e-4)
     assert both.steps[1] == one.steps[0]
+
+
+def test_latent_adam_steps_as_torch_adam():
+    """Our Adam (no torch._dynamo import) must follow torch.optim.Adam bit for bit."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(7, 103, generator=g)
+    z1 = torch.randn(3, 7, generator=g, requires_grad=True)
+    z2 = z1.detach().clone().requires_grad_(True)
+    ref = torch.optim.Adam([z1], lr=0.075, betas=(0.5, 0.5), weight_decay=7.5e-5)
+    ours = LatentAdam(z2, 0.075, (0.5, 0.5), 7.5e-5)
+    for _ in range(25):
+        for z, opt in ((z1, ref), (z2, ours)):
+            z.grad = None
+            (z @ a).sin().abs().sum().backward()
+            opt.step()
+    assert torch.equal(z1, z2)
+    assert not torch.equal(z1, torch.zeros_like(z1))
 
 
 def test_fit_rejects_bad_skins(model):
@@ -264,3 +281,8 @@ def test_unposing_removes_an_arm_pose_difference(model):
     assert standing.fit_errors_mm["arms"] < 10.0
     assert standing.post.intersections == 0 and standing.post.wrap_outside == 0
     assert max(standing.pose["pose_difference_deg"].values()) > 10.0
+    assert standing.pose["chosen"] == "standing" and standing.seconds["pose"] > 0
+    # a scan that fits within unpose_above_mm as it stands skips the pose step
+    near = Pipeline(model, unpose=True, unpose_above_mm=1e3).fit(skin)
+    assert near.pose["chosen"] == "keep" and "pose" not in near.seconds
+    assert near.fit_errors_mm == keep.fit_errors_mm

@@ -146,3 +146,21 @@ def test_corrupt_files_are_one_line(tmp_path):
     bad(tmp_path, "missing.obj", None, "no such file")
     (tmp_path / "folder.obj").mkdir()
     bad(tmp_path, "folder.obj", None, "is a folder")
+
+
+def test_plain_and_general_obj_paths_read_the_same(tmp_path):
+    """A plain OBJ (read by the one-C-call path) and the same mesh with v/vt face references
+    (read line by line) give the same vertices, faces and named parts."""
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(40, 3))
+    f = rng.integers(0, 40, size=(30, 3))
+    lines = ["# made by a test"] + [f"v {a!r} {b!r} {c!r}" for a, b, c in v.tolist()]
+    lines += ["vn 0 0 1", "s off", "o first"] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f[:12]]
+    lines += ["g second"] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f[12:]]
+    plain = "\n".join(lines) + "\n"
+    general = "\n".join(" ".join([t.split()[0]] + [f"{x}/1" for x in t.split()[1:]])
+                        if t.startswith("f ") else t for t in plain.splitlines())
+    a, b = read_mesh(write(tmp_path, "a.obj", plain)), read_mesh(write(tmp_path, "b.obj", general))
+    assert np.array_equal(a.vertices, v) and np.array_equal(a.faces, f)
+    assert np.array_equal(b.vertices, v) and np.array_equal(b.faces, f)
+    assert a.parts == b.parts == (("first", 0, 12), ("second", 12, 30))

@@ -157,6 +157,13 @@ def test_spiral_conv_is_gather_concat_linear():
     for v in range(5):
         cat = torch.cat([x[1, j] for j in spiral[v]])
         torch.testing.assert_close(y[1, v], narrow.linear(cat))
+    # and its CSR backward gives the gradient of the plain form
+    xg = x[:1].clone().requires_grad_(True)
+    w = torch.randn(1, 5, 2)
+    (narrow(xg) * w).sum().backward()
+    plain = torch.stack([torch.cat([xg[0, j] for j in spiral[v]]) for v in range(5)])
+    ref = torch.autograd.grad((narrow.linear(plain)[None] * w).sum(), xg)[0]
+    torch.testing.assert_close(xg.grad, ref)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -31,3 +31,44 @@ def input_key(*parts: str) -> str:
 def cache_path(kind: str, *parts: str, suffix: str = ".npz") -> Path:
     """``<cache>/<kind>-<hash(parts)><suffix>``."""
     return cache_dir() / f"{kind}-{input_key(*parts)}{suffix}"
+
+
+def cached_arrays(kind: str, parts: tuple, build, mmap: bool = True) -> dict:
+    """Arrays derived from ``parts`` (strings naming every input): read from
+    ``<cache>/<kind>-<hash(parts)>/`` (one ``.npy`` per array, memory-mapped copy-on-write
+    when ``mmap``: pages are read on demand and the file never changes; read-only maps crash
+    scipy 1.17's ``lu_solve``), else ``build()`` -> ``{name: ndarray}`` written there and returned.
+
+    The folder is written beside its final name and renamed into place, so a reader sees a
+    complete set or none; an unreadable or incomplete folder is built again (never unpickled:
+    ``allow_pickle=False``). Arrays keep their memory order (a Fortran LU stays Fortran)."""
+    import json
+    import shutil
+    import tempfile
+
+    import numpy as np
+
+    folder = cache_dir() / f"{kind}-{input_key(*parts)}"
+    manifest = folder / "arrays.json"
+    if manifest.is_file():
+        try:
+            names = json.loads(manifest.read_text())
+            return {n: np.load(folder / f"{n}.npy", mmap_mode="c" if mmap else None,
+                               allow_pickle=False) for n in names}
+        except (OSError, ValueError, TypeError):
+            pass  # damaged: rebuilt below
+    arrays = build()
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    try:
+        for n, a in arrays.items():
+            np.save(tmp / f"{n}.npy", np.asanyarray(a), allow_pickle=False)
+        (tmp / "arrays.json").write_text(json.dumps(list(arrays)))
+        if folder.exists():  # damaged, or another process won the race
+            shutil.rmtree(folder, ignore_errors=True)
+        try:
+            os.replace(tmp, folder)
+        except OSError:  # another process put a complete folder there first
+            pass
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return arrays

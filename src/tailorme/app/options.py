@@ -34,9 +34,10 @@ METHOD = typer.Option("fast", "--method", help="fast (encoder start + refinement
 COLL = typer.Option("paper", "--collisions", help="collision resolve: paper or viewer")
 ALLOW_POOR = typer.Option(False, "--allow-poor-fit",
                           help="exit 0 even when the quality gate fails (the warning stays)")
-POSE = typer.Option("standing", "--pose", help="standing: fit in the model's standing pose "
-                    "and put the result back into the scan's pose (arms, elbows, stance, head "
-                    "fitted first); keep: fit the scan as it stands")
+POSE = typer.Option("standing", "--pose", help="standing: unless the scan fits within 5 mm "
+                    "as it stands, also fit it in the model's standing pose (arms, elbows, "
+                    "stance, head fitted first), put that back into the scan's pose and keep "
+                    "the better fit; keep: fit the scan as it stands")
 POSES = ("standing", "keep")
 NO_REGISTER = typer.Option(False, "--no-register", help="refuse a scan that is not in the "
                            "template's topology instead of registering it first")

@@ -140,14 +140,23 @@ def gather(x: torch.Tensor, index: torch.Tensor, transpose=None) -> torch.Tensor
     return _Gather.apply(x, index, *transpose)
 
 
+def projected_index(spiral: torch.Tensor) -> torch.Tensor:
+    """(N * S,) rows of the projected table read by the "project, then gather" form of
+    :func:`spiral_conv`: entry (v, k) reads row ``spiral[v, k] * S + k``."""
+    s = spiral.shape[1]
+    return (spiral * s + torch.arange(s, device=spiral.device)).reshape(-1)
+
+
 def spiral_conv(x: torch.Tensor, spiral: torch.Tensor, weight: torch.Tensor,
-                bias: torch.Tensor | None, transpose=None) -> torch.Tensor:
+                bias: torch.Tensor | None, transpose=None, projected=None) -> torch.Tensor:
     """(B, N, C) -> (B, N, C_out): gather the S spiral neighbours, concatenate, linear map.
 
     ``spiral`` (N, S) int64; ``weight`` (C_out, S * C); neighbour-major order (entry s of the
     spiral gives columns ``s*C .. s*C + C - 1``). When C_out < C the same map is evaluated as
     "project, then gather and sum" (``y_v = sum_s W_s x_spiral[v,s]``), which moves C_out / C of
-    the memory (the final 32 -> 3 layer). ``transpose``: see :func:`gather`.
+    the memory (the final 32 -> 3 layer). ``transpose``: see :func:`gather`; ``projected``:
+    :func:`transpose_csr` of :func:`projected_index`, the same for the projected form (its
+    scatter-add backward was a fifth of a fit step on 2 cores).
     """
     b, n_in, c = x.shape
     n, s = spiral.shape
@@ -155,8 +164,7 @@ def spiral_conv(x: torch.Tensor, spiral: torch.Tensor, weight: torch.Tensor,
     if o < c:
         w = weight.reshape(o, s, c).permute(2, 1, 0).reshape(c, s * o)
         p = (x @ w).reshape(b, n_in * s, o)  # row u * s + k: W_k x_u
-        idx = spiral * s + torch.arange(s, device=spiral.device)
-        y = p.index_select(1, idx.reshape(-1)).reshape(b, n, s, o).sum(2)
+        y = gather(p, projected_index(spiral), projected).reshape(b, n, s, o).sum(2)
         return y if bias is None else y + bias
     g = gather(x, spiral.reshape(-1), transpose).reshape(b, n, s * c)
     return F.linear(g, weight, bias)
@@ -191,13 +199,19 @@ class SpiralConv(nn.Module):
         self.linear = nn.Linear(in_channels * self.spiral.shape[1], out_channels)
         nn.init.xavier_uniform_(self.linear.weight)
         nn.init.zeros_(self.linear.bias)
-        crow, col = transpose_csr(self.spiral, int(self.spiral.max()) + 1)
+        n_in = int(self.spiral.max()) + 1
+        crow, col = transpose_csr(self.spiral, n_in)
         self.register_buffer("t_crow", crow, persistent=False)
         self.register_buffer("t_col", col, persistent=False)
+        if out_channels < in_channels:  # the "project, then gather" form
+            crow, col = transpose_csr(projected_index(self.spiral), n_in * self.spiral.shape[1])
+            self.register_buffer("p_crow", crow, persistent=False)
+            self.register_buffer("p_col", col, persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        proj = ((self.p_crow, self.p_col) if self.out_channels < self.in_channels else None)
         return spiral_conv(x, self.spiral, self.linear.weight, self.linear.bias,
-                           (self.t_crow, self.t_col))
+                           (self.t_crow, self.t_col), proj)
 
 
 class Down(nn.Module):

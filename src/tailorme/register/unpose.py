@@ -29,6 +29,8 @@ from .body import (LOCAL_PRIOR, MAX_STEP, PHEN_PRIOR, PHENOTYPES, POSE_PRIOR, Bo
 
 #: Gauss-Newton steps of :func:`fit_pose_to_skin`.
 POSE_STEPS = 10
+#: The pose fit stops after a step that brought the mean distance down by less (m).
+POSE_TOL = 5e-5
 #: Template vertices the pose fit uses: one per this voxel edge (m).
 POSE_VOXEL = 0.02
 
@@ -80,7 +82,8 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
     phenotypes and local changes, each with its prior) to a skin (23752, 3) in template topology, metres, +y up: least squares on
     one template vertex per :data:`POSE_VOXEL` through the known template <-> Anny
     correspondence (each vertex a fixed barycentric point of an Anny triangle, its normal
-    offset taken off the target). -> :class:`~.body.BodyFit` (canonical frame: the skin's)."""
+    offset taken off the target). At most ``steps`` Gauss-Newton steps, fewer once a step
+    gains less than :data:`POSE_TOL`. -> :class:`~.body.BodyFit` (canonical frame: the skin's)."""
     from .frontend import voxel_pick
 
     t_start = time.perf_counter()
@@ -143,7 +146,10 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
         if best is None or dist <= best[0]:  # (equal: the best again, after a step back)
             if best is not None and dist < best[0]:
                 scale = min(1.0, 1.5 * scale)
+            settled = best is not None and best[0] - dist < POSE_TOL
             best = (dist, R.copy(), t.copy(), rv.clone(), dict(shape))
+            if settled:  # converged: a further step moves it by less than 0.05 mm
+                break
         else:  # the step made it worse: back to the best, half the step
             _, R, t, rv, shape = best
             R, t, rv, shape, scale = R.copy(), t.copy(), rv.clone(), dict(shape), 0.5 * scale

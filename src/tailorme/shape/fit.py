@@ -122,6 +122,33 @@ def _targets(skins) -> np.ndarray:
     return arr
 
 
+class LatentAdam:
+    """Adam with coupled weight decay on one tensor, step for step ``torch.optim.Adam``'s
+    single-tensor update (same operations, same order). Ours because constructing a
+    ``torch.optim`` optimiser imports ``torch._dynamo``: 1.6 s of every cold ``tailorme fit``
+    on 2 cores, for an update of 103 numbers per row."""
+
+    def __init__(self, param: torch.Tensor, lr: float, betas: tuple[float, float],
+                 weight_decay: float = 0.0, eps: float = 1e-8):
+        self.param, self.lr, self.betas = param, float(lr), tuple(map(float, betas))
+        self.weight_decay, self.eps, self.t = float(weight_decay), float(eps), 0
+        self.m = torch.zeros_like(param, memory_format=torch.preserve_format)
+        self.v = torch.zeros_like(param, memory_format=torch.preserve_format)
+
+    @torch.no_grad()
+    def step(self) -> None:
+        p, (b1, b2) = self.param, self.betas
+        g = p.grad
+        if self.weight_decay:
+            g = g.add(p, alpha=self.weight_decay)
+        self.t += 1
+        self.m.lerp_(g, 1 - b1)
+        self.v.mul_(b2).addcmul_(g, g.conj(), value=1 - b2)
+        bc1, bc2 = 1 - b1 ** self.t, 1 - b2 ** self.t
+        denom = (self.v.sqrt() / bc2 ** 0.5).add_(self.eps)
+        p.addcdiv_(self.m, denom, value=-self.lr / bc1)
+
+
 class Fitter:
     """Fits codes of a :class:`~tailorme.shape.model.TailorMe` model to skins (batched)."""
 
@@ -204,7 +231,7 @@ class Fitter:
         cfg, dev = self.config, self.model.device
         z = torch.tensor(z0, dtype=torch.float32, device=dev, requires_grad=True)
         tgt = torch.as_tensor(target, dtype=torch.float32, device=dev)
-        opt = torch.optim.Adam([z], lr=lr, betas=betas, weight_decay=cfg.weight_decay)
+        opt = LatentAdam(z, lr=lr, betas=betas, weight_decay=cfg.weight_decay)
         B = len(z0)
         best = np.full(B, 1e11)
         active = np.ones(B, dtype=bool)
@@ -240,7 +267,7 @@ class Fitter:
                 active &= ~stop_now
                 if not active.any():
                     break
-            opt.zero_grad(set_to_none=True)
+            z.grad = None
             per.sum().backward()  # rows are independent: the sum's gradient is per row
             opt.step()
             steps += active

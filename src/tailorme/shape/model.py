@@ -60,9 +60,13 @@ class TailorMe:
     @classmethod
     def load(cls, model: str | Path = "female", template: Template | None = None,
              device: str = "cpu") -> "TailorMe":
-        """``"female"`` / ``"male"``: the shipped weights; otherwise a checkpoint path."""
+        """``"female"`` / ``"male"``: the shipped weights; otherwise a checkpoint path. The
+        weights are frozen: a fit's backward then flows to the code only (no weight gradients:
+        a fifth less per fit step on 2 cores)."""
         template = template or load_template()
-        return cls(template, load_checkpoint(model_path(model), template, device=device))
+        ck = load_checkpoint(model_path(model), template, device=device)
+        ck.model.requires_grad_(False)
+        return cls(template, ck)
 
     # properties ---------------------------------------------------------------------------
     @property

@@ -37,6 +37,14 @@ from .post import PostConfig, PostProcessor, PostResult
 
 #: Mean skin error outside E (mm, Eq. 10 over those vertices) above which a fit is poor.
 MAX_FIT_ERROR_MM = 10.0
+#: ``unpose``: a scan whose fit as it stands is within this mean skin error outside E (mm) is
+#: not put through the pose step (fitting the posable body costs 2.5-5 s). Measured with
+#: the pose step on every scan: out-of-population cases within 5 mm as they stood gained at
+#: most 0.25 mm standing (female BMI 16-18: 3.55 -> 3.30 mm) and the rest lost 0.9-2.3 mm
+#: (ages 70-85, male BMI 16-18); six decoded female samples: 1.4-4.3 mm as they stood, 5.5
+#: -> 5.3 mm for the one above; where the pose differs it matters (arms +-20 degrees:
+#: 9.9-11.5 mm as they stand, 3.9-4.5 mm standing).
+UNPOSE_ABOVE_MM = 5.0
 #: Codes drawn at a time by :meth:`Pipeline.samples`; the first block is exactly
 #: ``model.sample(min(n, block), seed)``.
 SAMPLE_BLOCK = 256
@@ -149,13 +157,16 @@ class Pipeline:
     (:func:`tailorme.register.unpose.unpose_skin`), the skin carried to the standing pose by
     inverse skinning, fitted (and edited) there, and the decoded skin, the wrap and the edit
     carried back by the same per-vertex rotations; post-processing and the fit errors are
-    in the scan's pose, against the scan as it was given."""
+    in the scan's pose, against the scan as it was given. A scan that fits within
+    ``unpose_above_mm`` outside E as it stands skips the pose step (:data:`UNPOSE_ABOVE_MM`;
+    0 always takes it)."""
 
     def __init__(self, model, fit_config: FitConfig | None = None,
                  post_config: PostConfig | None = None, edit_config: EditConfig | None = None,
-                 unpose: bool = False):
+                 unpose: bool = False, unpose_above_mm: float = UNPOSE_ABOVE_MM):
         self.model = model
         self.unpose = bool(unpose)
+        self.unpose_above_mm = float(unpose_above_mm)
         self.fitter = Fitter(model, fit_config)
         self.editor = Editor(model, edit_config)
         self.post = PostProcessor(model.template, model.sex, post_config)
@@ -193,6 +204,11 @@ class Pipeline:
         keep = self.fitter(skin)
         if not self.unpose:
             return keep, None, 0.0, None
+        kept = fit_errors_mm(keep.layers[0].skin, keep.target[0], self.template)["outside_e"]
+        if kept <= self.unpose_above_mm:
+            return keep, None, 0.0, {"chosen": "keep", "fit_error_outside_e_mm": {"keep": kept},
+                                     "skipped": f"the fit as it stands is within "
+                                                f"{self.unpose_above_mm:g} mm outside E"}
         from ..register.unpose import unpose_skin
 
         say("pose")
@@ -201,8 +217,7 @@ class Pipeline:
         pose_s = time.perf_counter() - t0
         say("fit")
         standing = self.fitter(u.skin)
-        err = {"keep": fit_errors_mm(keep.layers[0].skin, keep.target[0],
-                                     self.template)["outside_e"],
+        err = {"keep": kept,
                "standing": fit_errors_mm(self._in_scan_pose(standing.layers[0], standing,
                                                             u).skin,
                                          skin, self.template)["outside_e"]}
@@ -237,7 +252,7 @@ class Pipeline:
         errors = fit_errors_mm(decoded.skin, scan, self.template)
         mae = float(1000.0 * np.abs(decoded.skin - scan).mean())
         return Outcome(post, res.code[0], before, measure(post.layers, self.template), mae,
-                       seconds={**({"pose": pose_s} if pose else {}),
+                       seconds={**({"pose": pose_s} if pose_s else {}),
                                 "fit": t1 - t0 - pose_s, "post": t2 - t1},
                        fit_errors_mm=errors, notes=tuple(_fit_notes(res, self.fit_config, u)),
                        pose=pose, fitted=decoded)
@@ -269,7 +284,7 @@ class Pipeline:
         errors = fit_errors_mm(decoded.skin, scan, self.template)
         mae = float(1000.0 * np.abs(decoded.skin - scan).mean())
         return Outcome(post, ed.code, before, measure(post.layers, self.template), mae,
-                       ed.errors_mm, {**({"pose": pose_s} if pose else {}),
+                       ed.errors_mm, {**({"pose": pose_s} if pose_s else {}),
                                       "fit": t1 - t0 - pose_s, "edit": t2 - t1, "post": t3 - t2},
                        errors, tuple(notes), pose, decoded)
 

@@ -71,7 +71,8 @@ class BoneEmbedding:
         head = np.setdiff1d(template.head, template.mouth)
         n_head = min(len(head), n_centres // 2)
         self.centres, self.warp = fps_warp(self.rest, [(head, n_head),
-                                                       (allowed, n_centres - n_head)])
+                                                       (allowed, n_centres - n_head)],
+                                           cache=(template.hash, sex, str(n_centres)))
 
     def __call__(self, layers: Layers, shrink: bool = True) -> np.ndarray:
         """(36860, 3) bone vertices for ``layers`` (its full wrap, E from the skin)."""
