@@ -14,6 +14,15 @@ Measures, in one run, per scan (median over the scans):
 Operators (factorisations) are built before timing; their build time is reported apart.
 Scans: the test split of ``--population DIR`` (ground truth known), else draws of the model.
 
+Cold columns (``tailorme fit`` run as a user runs it, a new process each time, wall time):
+
+* ``cold_fit_s``: median of ``--cold-runs`` runs on the first scan with the caches warm
+  (on-disk operators, numba's compiled kernels);
+* ``first_ever_fit_s``: one run with an empty ``$TAILORME_CACHE`` and ``$NUMBA_CACHE_DIR``
+  (everything built and compiled; ``--no-first-ever`` skips it);
+* ``folder_s_per_scan``: ``tailorme fit FOLDER`` on ``--folder`` scans in one call (one
+  pipeline), wall time per scan, the start-up included once.
+
 Run:  .venv/bin/python bench/inference.py --population POP --json bench/results/inference.json
 """
 
@@ -39,7 +48,46 @@ from tailorme.core.template import load_template
 
 warnings.filterwarnings("ignore", message=".*[Ss]parse.*")
 
-GOALS = {"fit_paper_s": 2.0, "fit_fast_s": 0.5, "post_s": 0.7}
+GOALS = {"fit_paper_s": 2.0, "fit_fast_s": 0.5, "post_s": 0.5, "decode_s": 0.05,
+         "cold_fit_s": 5.0}
+
+
+def cold_runs(a, skins, template) -> dict:
+    """Wall times of ``tailorme fit`` processes (see the module docstring)."""
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    from tailorme.core.io import write_mesh
+
+    cli = [sys.executable, "-m", "tailorme"]
+    tmp = Path(tempfile.mkdtemp(prefix="tailorme-bench-"))
+    scan = write_mesh(tmp / "scan.ply", skins[0], template.skin_faces)
+
+    def fit(args, env=None) -> float:
+        t = time.perf_counter()
+        res = subprocess.run([*cli, "fit", *map(str, args), "--sex", a.sex,
+                              "--device", a.device, *(["--model", a.model] if a.model else [])],
+                             capture_output=True, text=True, env={**os.environ, **(env or {})},
+                             timeout=1800)
+        if res.returncode not in (0, 3):
+            raise SystemExit(f"tailorme fit failed ({res.returncode}): {res.stderr[-500:]}")
+        return time.perf_counter() - t
+
+    out = {}
+    if a.first_ever:
+        fresh = {"TAILORME_CACHE": str(tmp / "cache"), "NUMBA_CACHE_DIR": str(tmp / "numba")}
+        out["first_ever_fit_s"] = fit([scan, "-o", tmp / "o0"], fresh)
+    fit([scan, "-o", tmp / "o1"])  # warms the caches of this machine
+    out["cold_fit_s"] = float(np.median([fit([scan, "-o", tmp / f"c{k}"])
+                                         for k in range(a.cold_runs)]))
+    if a.folder:
+        folder = tmp / "folder"
+        for k in range(a.folder):
+            write_mesh(folder / f"scan{k:02d}.ply", skins[k % len(skins)], template.skin_faces)
+        out["folder_scans"] = a.folder
+        out["folder_s_per_scan"] = fit([folder, "-o", tmp / "of"]) / a.folder
+    return out
 
 
 def scans_of(args, model, template):
@@ -65,7 +113,13 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--json")
+    p.add_argument("--cold-runs", type=int, default=3, help="tailorme fit processes timed")
+    p.add_argument("--folder", type=int, default=20, help="scans in the one-call folder run "
+                   "(0: none)")
+    p.add_argument("--no-first-ever", dest="first_ever", action="store_false",
+                   help="skip the run with empty caches")
     a = p.parse_args(argv)
+    load0 = os.getloadavg()[0]  # before this run's own load: how idle the machine was
     if a.threads:
         torch.set_num_threads(a.threads)
     template = load_template()
@@ -108,14 +162,17 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     fitters["fast"](np.stack(skins))
     batched = (time.perf_counter() - t) / len(skins)
+    cold = cold_runs(a, skins, template) if a.cold_runs > 0 else {}
     res = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+    res.update(cold)
     res.update({f"{k}_max": float(np.max([r[k] for r in rows])) for k in
                 ("post_intersections", "edit_intersections", "edit_max_error_mm")})
     res.update(batched_fit_fast_s_per_scan=batched, operators_build_s=build_s,
                n_scans=len(rows), scans=("population " + a.split) if a.population else "model",
                sex=model.sex, device=a.device, threads=torch.get_num_threads(),
                cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
-               loadavg_1min=os.getloadavg()[0], goals_s=GOALS, per_scan=rows)
+               loadavg_1min=load0, loadavg_1min_after_cold=os.getloadavg()[0],
+               goals_s=GOALS, per_scan=rows)
     print(f"{'metric':<32}{'value':>12}{'goal':>10}")
     for k, v in res.items():
         if isinstance(v, float):

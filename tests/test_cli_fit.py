@@ -152,3 +152,53 @@ def test_fit_and_edit_bad_inputs_exit_2_and_write_nothing(tmp_path, template, me
     one_line_error(run("fit", scan_file, "-o", out, "--model", tmp_path / "none.safetensors"),
                    "none.safetensors")
     assert not out.exists()
+
+
+def test_fit_a_folder_as_a_batch(tmp_path, scan_file, template):
+    """A folder (and a file named beside it) through one call: one pipeline, one line and one
+    folder per scan, a refused file named and skipped, exit 2, and a summary of every file."""
+    from tailorme.shape.model import TailorMe
+
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    m = TailorMe.load("female", template)
+    write_mesh(folder / "b.ply", m.decode_layers(m.sample(1, seed=5))[0].skin, template.skin_faces)
+    (folder / "broken.obj").write_text("v 0 0\n")
+    (folder / "notes.txt").write_text("not a scan")  # not a mesh format: not picked up
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    twin = write_mesh(other / "b.obj", read_mesh(scan_file).vertices, template.skin_faces)
+    res = run("fit", folder, twin, "-o", tmp_path / "o", "--format", "ply")
+    assert res.returncode == 2, res.stderr
+    errors = [ln for ln in res.stderr.splitlines() if ln.startswith("tailorme: error:")]
+    assert len(errors) == 1 and "broken.obj" in errors[0] and "Traceback" not in res.stderr
+    lines = res.stdout.splitlines()
+    assert [ln.split(":")[0] for ln in lines[:2]] == ["b.ply", "b.obj"]
+    assert "2 of 3 scans done" in lines[-1] and "1 refused" in lines[-1]
+    doc = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert doc["n_files"] == 3 and doc["n_done"] == 2 and doc["n_refused"] == 1
+    assert doc["seconds_per_scan"]["median"] > 0 and doc["startup_seconds"] > 0
+    rows = {r["input"].split("/")[-1]: r for r in doc["files"]}
+    assert "no vertices" in rows["broken.obj"]["error"] or "coordinates" in rows["broken.obj"]["error"]
+    for name, sub in (("b.ply", "b"), ("b.obj", "b_2")):  # stems repeat: b, b_2
+        r = rows[name]
+        assert r["output"].endswith(sub) and r["intersections"] == 0 and r["passed"]
+        assert r["fit_error_mm"]["outside_e"] < 10.0
+        own = json.loads((tmp_path / "o" / sub / "fit.json").read_text())
+        assert own["skin_mae_mm"] == r["skin_mae_mm"] and len(own["latent"]) == 103
+        assert sorted(p.name for p in (tmp_path / "o" / sub).iterdir()) == [
+            "fit.json", "fit_bones.ply", "fit_skin.ply", "fit_wrap.ply"]
+
+
+def test_measure_several_files_and_bad_batch_arguments(tmp_path, scan_file):
+    res = run("measure", scan_file, scan_file.parent, "--json", tmp_path / "m.json")
+    assert res.returncode == 0, res.stderr  # the same file twice runs once
+    doc = json.loads((tmp_path / "m.json").read_text())
+    assert doc["n_files"] == 1 and doc["files"][0]["measurements"]["waist"] > 0.5
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    one_line_error(run("fit", empty, "-o", tmp_path / "o"), "without scans")
+    one_line_error(run("edit", scan_file, tmp_path / "missing.obj", "--waist", "-0.01",
+                       "-o", tmp_path / "o"), "missing.obj", "no such file")
+    one_line_error(run("measure", scan_file, empty.parent / "x.docx"), "unknown mesh format")
+    assert not (tmp_path / "o").exists()

@@ -28,6 +28,7 @@ from typing import Optional
 import typer
 
 from ..core.sex import Sex
+from .. import heap
 from ..errors import InvalidInputError
 from . import cli_learn, cli_register, runner
 from .view import view_cmd
@@ -118,14 +119,14 @@ def quality_gate(problems: list[str], allow_poor: bool) -> int:
     return 3 if fail else 0
 
 
-def _finish(summary: dict, files: list[Path], json_path: Optional[Path], t0: float) -> None:
+def _finish(summary: dict, json_path: Optional[Path], t0: float) -> None:
+    """Write ``summary`` (its ``files`` listed, ``wall_seconds`` added) to ``--json``."""
     from ..core.io import write_text_atomic
 
-    summary["files"] = [str(f) for f in files]
     summary["wall_seconds"] = time.perf_counter() - t0
     if json_path is not None:
         write_text_atomic(json_path, json.dumps(summary, indent=1))
-    typer.echo(f"wrote {len(files)} files in {summary['wall_seconds']:.1f} s")
+    typer.echo(f"wrote {len(summary['files'])} files in {summary['wall_seconds']:.1f} s")
 
 
 def _check_common(out: Path, fmt: str, json_path: Optional[Path], method: str,
@@ -138,13 +139,14 @@ def _check_common(out: Path, fmt: str, json_path: Optional[Path], method: str,
     check_output_file(json_path)
 
 
-def _run_job(pipe, job, what: str):
-    """Run ``job(progress)`` under a progress display; print the job's notes."""
+def _run_job(pipe, job, what: str, named: bool = False):
+    """Run ``job(progress)`` under a progress display; print the job's notes (``named``:
+    each starting with ``what``, the scan's name, as in a batch)."""
     with Progress() as prog:
         prog.stage(what)
         oc = job(lambda step: prog.stage(f"{STAGES.get(step, step)} {what}"))
     for note in oc.notes:
-        typer.echo(f"note: {note}", err=True)
+        typer.echo(f"note: {what + ': ' if named else ''}{note}", err=True)
     return oc
 
 
@@ -186,10 +188,13 @@ def demo(out: Path = typer.Option(Path("tailorme-demo"), "-o", "--out", help="ou
 
 
 @app.command("measure")
-def measure_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology, or "
-                                             "any scan (registered first)"),
+def measure_cmd(skins: list[Path] = typer.Argument(..., help="skin meshes in template "
+                                                   "topology, or any scans (registered "
+                                                   "first); files or folders",
+                                                   metavar="SCAN"),
                 wrap: Optional[Path] = typer.Option(None, "--wrap",
-                                                    help="skeleton wrap (cut or full)"),
+                                                    help="skeleton wrap (cut or full) of a "
+                                                    "single skin"),
                 json_path: Optional[Path] = JSON, sex: Sex = SEX,
                 no_register: bool = NO_REGISTER):
     """Print the seven TailorMe measurements (girths from the skin, lengths from the wrap)."""
@@ -199,51 +204,136 @@ def measure_cmd(skin: Path = typer.Argument(..., help="skin mesh in template top
     from ..core.measure import format_table, measure_skin, measure_wrap
     from ..core.meshio import load_wrap
     from ..core.template import load_template
+    from ..errors import MeshFormatError
+    from .batch import expand
 
     check_output_file(json_path)
     template = load_template()
-    s, report = _load_scan(skin, template, sex, not no_register)
-    values = {}
-    if wrap is not None:  # into the frame the skin was aligned to
-        t = np.asarray(report.get("transform", np.eye(4)), dtype=np.float64)
-        w = load_wrap(wrap, template)
-        values.update(measure_wrap(w @ t[:3, :3].T + t[:3, 3], template))
-    values.update(measure_skin(s, template))
-    typer.echo(format_table(values))
+    inputs = expand(skins)
+    if wrap is not None and inputs.batch:
+        raise InvalidInputError("--wrap goes with a single skin, not a batch")
+    docs, refused = [], 0
+    for path in inputs.files:
+        try:
+            s, report = _load_scan(path, template, sex, not no_register)
+        except (InvalidInputError, MeshFormatError) as exc:
+            if not inputs.batch:
+                raise
+            refused += 1
+            typer.echo(f"tailorme: error: {exc}", err=True)
+            docs.append({"input": str(path), "error": str(exc)})
+            continue
+        values = {}
+        if wrap is not None:  # into the frame the skin was aligned to
+            t = np.asarray(report.get("transform", np.eye(4)), dtype=np.float64)
+            w = load_wrap(wrap, template)
+            values.update(measure_wrap(w @ t[:3, :3].T + t[:3, 3], template))
+        values.update(measure_skin(s, template))
+        typer.echo(f"{path}\n{format_table(values)}" if inputs.batch else format_table(values))
+        docs.append({"input": str(path), "unit": "m", "measurements": values, "report": report})
     if json_path is not None:
-        write_text_atomic(json_path, json.dumps({"unit": "m", "measurements": values,
-                                                 "input": report}, indent=2))
+        doc = ({"unit": "m", "measurements": docs[0]["measurements"],
+                "input": docs[0]["report"]} if not inputs.batch else
+               {"unit": "m", "n_files": len(docs), "n_refused": refused, "files": docs})
+        write_text_atomic(json_path, json.dumps(doc, indent=2))
+    return 2 if refused else 0
+
+
+SCANS_HELP = ("skin meshes in template topology (metres), or any scans (registered first); "
+              "several files or a folder run as a batch (OUT/<stem>/ each, a summary JSON)")
+
+
+def batch_exit(res, allow_poor: bool) -> int:
+    """Exit code of a batch: 2 when a file was refused, else the quality gate's."""
+    if res.refused:
+        return 2
+    last = [f"{len(res.problems)} quality-gate problem(s); the last: {res.problems[-1]}"
+            ] if res.problems else []
+    return quality_gate(last, allow_poor)
+
+
+def _batch_or_one(command: str, skins: list[Path], out: Path, json_path, allow_poor: bool,
+                  t0: float, load_pipeline, one) -> int:
+    """Run ``one(get_pipeline, path, folder, single)`` -> (summary, line, problems) on one
+    scan (its outputs in ``out``, the summary at ``--json``) or on a batch (:mod:`.batch`:
+    one pipeline for all, loaded before the first scan)."""
+    from . import batch
+
+    inputs = batch.expand(skins)
+    if not inputs.batch:
+        def load():  # after the scan is read: a bad scan is refused before the model loads
+            with Progress() as prog:
+                prog.stage("loading the model")
+                return load_pipeline()
+
+        doc, line, problems = one(load, inputs.files[0], out, True)
+        typer.echo(line)
+        _finish(doc, json_path, t0)
+        return quality_gate(problems, allow_poor)
+    with Progress() as prog:
+        prog.stage("loading the model")
+        pipe = load_pipeline()
+    startup = time.perf_counter() - t0
+
+    def job(path: Path, folder: Path):
+        t = time.perf_counter()
+        doc, line, problems = one(lambda: pipe, path, folder, False)
+        doc["wall_seconds"] = time.perf_counter() - t
+        batch.write_json(folder / f"{command}.json", doc)
+        return doc, line, problems
+
+    return batch_exit(batch.run_batch(command, inputs, out, job, json_path, startup),
+                      allow_poor)
+
+
+def _scan_job(command: str, template, card, sex, register: bool, pose: str, fmt: str, run,
+              describe):
+    """The ``one`` of :func:`_batch_or_one` for ``fit`` / ``edit``: read (and register) the
+    scan, ``run(pipe, scan, progress, unpose)`` -> Outcome, write its meshes; ``describe(oc)``
+    -> (its line, the table a single scan prints, what a batch line adds)."""
+    def one(get_pipe, path: Path, folder: Path, single: bool):
+        scan, report = _load_scan(path, template, sex, register)
+        pipe = get_pipe()
+        oc = _run_job(pipe, lambda p: run(pipe, scan, p, _unpose(pose, report)), path.name,
+                      not single)
+        line, table, tail = describe(oc)
+        if single:
+            typer.echo(f"{command}: {line}", err=True)
+        files = _write_outcome(folder, command, oc, template, fmt)
+        doc = {**oc.summary(), "input": report, "model": str(card.path),
+               "files": [str(f) for f in files]}
+        return doc, table if single else f"{path.name}: {line}{tail}", oc.quality["problems"]
+    return one
 
 
 @app.command("fit")
-def fit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology (metres), "
-                                        "or any scan (registered first)"),
+def fit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="SCAN"),
             out: Path = typer.Option(..., "-o", "--out", help="output folder"),
             sex: Sex = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
             fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
             collisions: str = COLL, allow_poor: bool = ALLOW_POOR,
             no_register: bool = NO_REGISTER, pose: str = POSE):
-    """Fit the model to a skin: its skeleton wrap, bones and measurements."""
+    """Fit the model to skins: their skeleton wraps, bones and measurements."""
     from ..core.measure import format_table
     from ..core.template import load_template
 
     t0 = time.perf_counter()
     _check_common(out, fmt, json_path, method, collisions, device)
     check_choice(pose, POSES, "--pose")
-    card = _card(model, sex)
-    scan, report = _load_scan(skin, load_template(), sex, not no_register)
-    with Progress() as prog:
-        prog.stage("loading the model")
-        pipe = _pipeline(card, device, method, collisions, unpose=_unpose(pose, report))
-    oc = _run_job(pipe, lambda p: pipe.fit(scan, progress=p), skin.name)
-    typer.echo(f"fit: skin MAE {oc.skin_mae_mm:.2f} mm ({oc.fit_errors_mm['outside_e']:.2f} mm "
-               f"outside E) in {oc.seconds['fit']:.2f} s; post-processing "
-               f"{oc.seconds['post']:.2f} s; {oc.post.intersections} intersections", err=True)
-    typer.echo(format_table(oc.after))
-    files = _write_outcome(out, "fit", oc, pipe.template, fmt)
-    summary = {**oc.summary(), "input": report, "model": str(card.path)}
-    _finish(summary, files, json_path, t0)
-    return quality_gate(oc.quality["problems"], allow_poor)
+    card, template = _card(model, sex), load_template()
+
+    def describe(oc):
+        return (f"skin MAE {oc.skin_mae_mm:.2f} mm ({oc.fit_errors_mm['outside_e']:.2f} mm "
+                f"outside E) in {oc.seconds['fit']:.2f} s; post-processing "
+                f"{oc.seconds['post']:.2f} s; {oc.post.intersections} intersections",
+                format_table(oc.after), "")
+
+    one = _scan_job("fit", template, card, sex, not no_register, pose, fmt,
+                    lambda pipe, scan, p, unpose: pipe.fit(scan, progress=p, unpose=unpose),
+                    describe)
+    return _batch_or_one("fit", skins, out, json_path, allow_poor, t0,
+                         lambda: _pipeline(card, device, method, collisions,
+                                           unpose=pose == "standing"), one)
 
 
 _MEAS_HELP = "change in metres (within +-4 population SD)"
@@ -263,8 +353,7 @@ def _pairs(items: list[str], flag: str, key=str, form: str = "NAME=VALUE") -> di
 
 
 @app.command("edit")
-def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topology (metres), "
-                                         "or any scan (registered first)"),
+def edit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="SCAN"),
              out: Path = typer.Option(..., "-o", "--out", help="output folder"),
              torso_length: Optional[float] = typer.Option(None, "--torso-length", help=_MEAS_HELP),
              arm_length: Optional[float] = typer.Option(None, "--arm-length", help=_MEAS_HELP),
@@ -285,7 +374,7 @@ def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolo
              fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
              collisions: str = COLL, allow_poor: bool = ALLOW_POOR,
              no_register: bool = NO_REGISTER, pose: str = POSE):
-    """Fit a skin, change measurements locally (delta manipulation), post-process, export."""
+    """Fit skins, change measurements locally (delta manipulation), post-process, export."""
     from ..core.measure import format_table
     from ..core.template import load_template
     from ..shape.edit import HOLDS, EditConfig, EditRequest
@@ -302,23 +391,23 @@ def edit_cmd(skin: Path = typer.Argument(..., help="skin mesh in template topolo
     if not (request.changes or request.targets or request.latents):
         raise InvalidInputError("nothing to edit: give a measurement change, --target or "
                                 "--latent")
-    card = _card(model, sex)
+    card, template = _card(model, sex), load_template()
     card.check_request(request)
-    scan, report = _load_scan(skin, load_template(), sex, not no_register)
-    with Progress() as prog:
-        prog.stage("loading the model")
-        pipe = _pipeline(card, device, method, collisions, edit=EditConfig(hold=hold,
-                                                                            local=local),
-                         unpose=_unpose(pose, report))
-    oc = _run_job(pipe, lambda p: pipe.edit(scan, request, progress=p), skin.name)
-    typer.echo(f"fit {oc.seconds['fit']:.2f} s (skin MAE {oc.skin_mae_mm:.2f} mm), edit "
-               f"{oc.seconds['edit']:.2f} s, post-processing {oc.seconds['post']:.2f} s, "
-               f"{oc.post.intersections} intersections", err=True)
-    typer.echo(format_table(oc.before, oc.after))
-    files = _write_outcome(out, "edit", oc, pipe.template, fmt)
-    summary = {**oc.summary(), "input": report, "model": str(card.path)}
-    _finish(summary, files, json_path, t0)
-    return quality_gate(oc.quality["problems"], allow_poor)
+
+    def describe(oc):
+        worst = max(oc.edit_errors_mm.values(), key=abs, default=0.0)
+        return (f"fit {oc.seconds['fit']:.2f} s (skin MAE {oc.skin_mae_mm:.2f} mm), edit "
+                f"{oc.seconds['edit']:.2f} s, post-processing {oc.seconds['post']:.2f} s, "
+                f"{oc.post.intersections} intersections", format_table(oc.before, oc.after),
+                f"; edit off by at most {abs(worst):.1f} mm")
+
+    one = _scan_job("edit", template, card, sex, not no_register, pose, fmt,
+                    lambda pipe, scan, p, unpose: pipe.edit(scan, request, progress=p,
+                                                            unpose=unpose), describe)
+    return _batch_or_one("edit", skins, out, json_path, allow_poor, t0,
+                         lambda: _pipeline(card, device, method, collisions,
+                                           edit=EditConfig(hold=hold, local=local),
+                                           unpose=pose == "standing"), one)
 
 
 def _body_bytes(template, fmt: str, bones: bool) -> float:
@@ -328,17 +417,6 @@ def _body_bytes(template, fmt: str, bones: bool) -> float:
     if bones:
         v, f = v + len(template.bones.vertices), f + len(template.bones.faces)
     return 1.2 * (v * per_v + f * per_f)
-
-
-def _release_memory() -> None:
-    """Hand the heap freed by the last body back to the system (glibc ``malloc_trim``): the
-    post-processing's factorisations fragment it, and RSS would creep from body to body."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):
-        pass  # not glibc: nothing to trim
 
 
 PERSON_KEYS = ("latent", "measurements_after", "intersections", "wrap_vertices_outside_skin",
@@ -390,7 +468,7 @@ def sample_cmd(out: Path = typer.Option(..., "-o", "--out", help="output folder"
             if not s["quality"]["passed"]:
                 failed.append(f"{stem}: {s['quality']['problems'][0]}")
             del oc, s, person
-            _release_memory()
+            heap.release()  # the factorisations fragment the heap: RSS stays flat
             prog.advance()
     typer.echo(f"{n} people, {totals['intersections']} intersections in all")
     head = {"n": n, "seed": seed, "scale": scale, "sex": str(card.sex), "model": str(card.path),

@@ -190,6 +190,13 @@ def _winding(V, F, P, c, start, items):
     return out
 
 
+def face_bounds(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi), each (m, 3): the bounding box of every face (elementwise over the three
+    corners: 5x faster than reducing a (m, 3, 3) gather over its corner axis)."""
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    return np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
+
+
 class TriangleGrid:
     """Uniform grid over the bounding boxes of the faces of one mesh, built once.
 
@@ -203,8 +210,7 @@ class TriangleGrid:
 
     def __init__(self, V: np.ndarray, F: np.ndarray, planar: bool = False, cell: float = 1.0):
         self.V, self.F = np.ascontiguousarray(V, dtype=np.float64), np.asarray(F, np.int64)
-        tri = self.V[self.F]
-        self.lo, self.hi = tri.min(axis=1), tri.max(axis=1)
+        self.lo, self.hi = face_bounds(self.V, self.F)
         self.o, top = self.lo.min(axis=0), self.hi.max(axis=0)
         h = max(float((self.hi - self.lo).max(axis=1).mean()) * cell, 1e-12)
         while np.prod(np.ceil((top - self.o) / h)[: 2 if planar else 3]) > 4e6:
@@ -226,10 +232,10 @@ class TriangleGrid:
         """
         QV, QF = np.ascontiguousarray(QV, dtype=np.float64), np.asarray(QF, np.int64)
         rows = np.arange(len(QF)) if rows is None else np.asarray(rows, np.int64)
-        tri = QV[QF[rows]]
+        lo, hi = face_bounds(QV, QF[rows])
         args = (self.V, self.F, self.lo, self.hi, self.c0, QV, QF)
         grid = (self.dims, self.start, self.items)
-        qc = (self.cells(tri.min(axis=1)), self.cells(tri.max(axis=1)))
+        qc = (self.cells(lo), self.cells(hi))
         counts, hits = _grid_pairs(*args, rows, *qc, *grid, 16)
         over = np.flatnonzero(counts > 16)  # rare: a face crossing many others; redo those
         if len(over):

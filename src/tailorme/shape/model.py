@@ -62,7 +62,12 @@ class TailorMe:
              device: str = "cpu") -> "TailorMe":
         """``"female"`` / ``"male"``: the shipped weights; otherwise a checkpoint path. The
         weights are frozen: a fit's backward then flows to the code only (no weight gradients:
-        a fifth less per fit step on 2 cores)."""
+        a fifth less per fit step on 2 cores). Loading also lets the process heap keep freed
+        blocks (:func:`tailorme.heap.keep_freed`: decodes reuse their activations instead of
+        page-faulting them in again; ``TAILORME_KEEP_HEAP=0`` leaves malloc alone)."""
+        from ..heap import keep_freed
+
+        keep_freed()
         template = template or load_template()
         ck = load_checkpoint(model_path(model), template, device=device)
         ck.model.requires_grad_(False)

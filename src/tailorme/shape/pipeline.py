@@ -192,7 +192,7 @@ class Pipeline:
         _ = self.editor.stitcher
         return self
 
-    def _fit(self, skin: np.ndarray, say):
+    def _fit(self, skin: np.ndarray, say, unpose: bool | None = None):
         """(fit result, the :class:`~tailorme.register.unpose.Unposed` map or None, seconds of
         the pose step, pose report or None) of one scan.
 
@@ -202,7 +202,7 @@ class Pipeline:
         body, extreme local shape) for pose, and then the plain fit is the better one."""
         say("fit")
         keep = self.fitter(skin)
-        if not self.unpose:
+        if not (self.unpose if unpose is None else unpose):
             return keep, None, 0.0, None
         kept = fit_errors_mm(keep.layers[0].skin, keep.target[0], self.template)["outside_e"]
         if kept <= self.unpose_above_mm:
@@ -236,11 +236,12 @@ class Pipeline:
         wrap = u.to_posed(full)[self.template.cut_to_full]
         return Layers(wrap, u.to_posed(layers.skin + shift))
 
-    def fit(self, skin: np.ndarray, progress=None) -> Outcome:
-        """Fit one scan (23752, 3) m; the output skin is the scan, post-processed."""
+    def fit(self, skin: np.ndarray, progress=None, unpose: bool | None = None) -> Outcome:
+        """Fit one scan (23752, 3) m; the output skin is the scan, post-processed.
+        ``unpose`` (default: the pipeline's) for this scan only."""
         say = progress or (lambda step: None)
         t0 = time.perf_counter()
-        res, u, pose_s, pose = self._fit(np.asarray(skin), say)
+        res, u, pose_s, pose = self._fit(np.asarray(skin), say, unpose)
         t1 = time.perf_counter()
         decoded = self._in_scan_pose(res.layers[0], res, u)
         scan = res.target[0] if u is None else np.asarray(skin, dtype=np.float64)
@@ -257,12 +258,14 @@ class Pipeline:
                        fit_errors_mm=errors, notes=tuple(_fit_notes(res, self.fit_config, u)),
                        pose=pose, fitted=decoded)
 
-    def edit(self, skin: np.ndarray, request: EditRequest, progress=None) -> Outcome:
-        """Fit ``skin``, apply ``request`` by delta manipulation, post-process."""
+    def edit(self, skin: np.ndarray, request: EditRequest, progress=None,
+             unpose: bool | None = None) -> Outcome:
+        """Fit ``skin``, apply ``request`` by delta manipulation, post-process (``unpose``:
+        as in :meth:`fit`)."""
         say = progress or (lambda step: None)
         self.model.card.check_request(request)  # before the fit, not after it
         t0 = time.perf_counter()
-        res, u, pose_s, pose = self._fit(np.asarray(skin), say)
+        res, u, pose_s, pose = self._fit(np.asarray(skin), say, unpose)
         t1 = time.perf_counter()
         say("edit")
         ed = self.editor(res.code[0], request, scan=res.target[0], stitch_head=False)
