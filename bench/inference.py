@@ -66,7 +66,7 @@ def cold_runs(a, skins, template) -> dict:
 
     def fit(args, env=None) -> float:
         t = time.perf_counter()
-        res = subprocess.run([*cli, "fit", *map(str, args), "--sex", a.sex,
+        res = subprocess.run([*cli, "fit", *map(str, args), "--sex", a.sex, "--pose", a.pose,
                               "--device", a.device, *(["--model", a.model] if a.model else [])],
                              capture_output=True, text=True, env={**os.environ, **(env or {})},
                              timeout=1800)
@@ -118,6 +118,8 @@ def main(argv=None) -> int:
                    "(0: none)")
     p.add_argument("--no-first-ever", dest="first_ever", action="store_false",
                    help="skip the run with empty caches")
+    p.add_argument("--pose", default="standing", choices=("standing", "keep"),
+                   help="--pose of the tailorme fit runs (keep: no Anny needed)")
     a = p.parse_args(argv)
     load0 = os.getloadavg()[0]  # before this run's own load: how idle the machine was
     if a.threads:

@@ -261,6 +261,23 @@ def test_pipeline_fit_reports_region_errors_and_quality(model, person):
     assert first.quality["passed"] and first.fit_errors_mm is None
 
 
+def test_soft_tissue_edit_resolves_the_fit_first(model, template):
+    """A soft-tissue edit moves the skin over a wrap already resolved under the scan: the
+    skin-side resolve meets only the edit's crossings, fewer than the fit's own."""
+    from tailorme.core.collision import count_intersections
+    from tailorme.shape.pipeline import Pipeline
+    from tailorme.shape.post import PostConfig
+
+    scan = Layers.mean(template).skin  # the CAESAR mean: its fit's wrap crosses the scan
+    pipe = Pipeline(model, post_config=PostConfig(bones=False))
+    fit = pipe.fitter(scan)
+    raw = count_intersections(fit.target[0], fit.layers[0].wrap, template)
+    oc = pipe.edit(scan, EditRequest({"waist": -0.05}))
+    assert raw > 20 and oc.post.report.initial_intersections < raw / 4, raw
+    assert oc.post.intersections == 0 and oc.post.wrap_outside == 0
+    assert abs(oc.edit_errors_mm["waist"]) < 2.0
+
+
 @pytest.mark.slow
 def test_unposing_removes_an_arm_pose_difference(model):
     """Arms 20 degrees wider than the population's: fitted as they stand the arms are cm off;

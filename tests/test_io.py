@@ -164,3 +164,10 @@ def test_plain_and_general_obj_paths_read_the_same(tmp_path):
     assert np.array_equal(a.vertices, v) and np.array_equal(a.faces, f)
     assert np.array_equal(b.vertices, v) and np.array_equal(b.faces, f)
     assert a.parts == b.parts == (("first", 0, 12), ("second", 12, 30))
+
+
+@pytest.mark.parametrize("head", ["OFF 3 1 0\n", "OFF\n3 1 0\n", "OFF\n\n3 1 0\n"])
+def test_plain_off_headers(tmp_path, head):
+    m = read_mesh(write(tmp_path, "t.off", head + "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n"))
+    assert np.array_equal(m.vertices, TRI) and m.faces.tolist() == [[0, 1, 2]]
+    bad(tmp_path, "short.off", head + "0 0 0\n1 0 0\n3 0 1 2\n", "promises 3 vertices")

@@ -109,8 +109,36 @@ class _Rig:
     levels: dict           # landmark -> level on the mean skin (m), for reference
 
 
+#: Bumped when :func:`_build` changes (keys the rig's on-disk cache).
+RIG_VERSION = "1"
+
+
 def _rig(template: Template) -> _Rig:
-    return template.derived(_CACHE_KEY, lambda: _build(template))
+    """The template's rig: from memory, else the on-disk cache (0.3 s of building per
+    process otherwise), else built."""
+    from ..cache import cached_arrays
+
+    def build() -> dict:
+        r = _build(template)
+        arrays = {"steps": np.asarray(r.steps, np.int64), "edges": r.edges,
+                  "level_names": np.array(list(r.levels)),
+                  "level_values": np.array(list(r.levels.values()), np.float64)}
+        for k, (idx, w) in enumerate(r.joints):
+            arrays[f"joint{k}_idx"], arrays[f"joint{k}_w"] = idx, w
+        for k, (lo, hi) in enumerate(r.rings):
+            arrays[f"ring{k}_lo"], arrays[f"ring{k}_hi"] = lo, hi
+        return arrays
+
+    def load() -> _Rig:
+        a = {k: np.asarray(v) for k, v in
+             cached_arrays("measure_rig", (template.hash, RIG_VERSION), build, mmap=False).items()}
+        return _Rig(joints=tuple((a[f"joint{k}_idx"], a[f"joint{k}_w"])
+                                 for k in range(len(_JOINTS))),
+                    rings=tuple((a[f"ring{k}_lo"], a[f"ring{k}_hi"]) for k in range(len(_BANDS))),
+                    steps=tuple(int(v) for v in a["steps"]), edges=a["edges"],
+                    levels={str(n): float(v) for n, v in zip(a["level_names"],
+                                                             a["level_values"])})
+    return template.derived(_CACHE_KEY, load)
 
 
 def _bone_parts(template: Template):

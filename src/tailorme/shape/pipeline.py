@@ -271,11 +271,20 @@ class Pipeline:
         ed = self.editor(res.code[0], request, scan=res.target[0], stitch_head=False)
         t2 = time.perf_counter()
         say("post")
+        side, layers = self._side(request), ed.layers
+        if side == "skin":
+            # the fit's own crossings (its decoded wrap through the scan) resolved first, on
+            # the wrap side as after a fit, and the edit's wrap change added: the skin side
+            # then meets only what the edit made. Waist -5 cm on five scans: the skin-side
+            # resolve took 1.5-2.2 s and left crossings on four (fixed by the fallback).
+            base = res.layers[0].wrap
+            fixed = self.post.resolver.resolve_wrap(res.target[0], base)[0]
+            layers = Layers(layers.wrap + (fixed - base), layers.skin)
         scan = res.target[0] if u is None else np.asarray(skin, dtype=np.float64)
-        edited = self._in_scan_pose(ed.layers, res, u)
+        edited = self._in_scan_pose(layers, res, u)
         decoded = self._in_scan_pose(res.layers[0], res, u)
         before = ed.before if u is None else measure(Layers(decoded.wrap, scan), self.template)
-        post = self.post(edited, scan=scan, resolve=self._side(request))
+        post = self.post(edited, scan=scan, resolve=side)
         t3 = time.perf_counter()
         notes = _fit_notes(res, self.fit_config, u)
         if ed.stopped in ("iterations", "seconds"):
