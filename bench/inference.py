@@ -17,7 +17,8 @@ Scans: the test split of ``--population DIR`` (ground truth known), else draws o
 Cold columns (``tailorme fit`` run as a user runs it, a new process each time, wall time):
 
 * ``cold_fit_s``: median of ``--cold-runs`` runs on the first scan with the caches warm
-  (on-disk operators, numba's compiled kernels);
+  (on-disk operators, numba's compiled kernels); ``cold_fit_keep_s`` the same with
+  ``--pose keep`` (no pose step: what a scan that fits within 5 mm as it stands costs);
 * ``first_ever_fit_s``: one run with an empty ``$TAILORME_CACHE`` and ``$NUMBA_CACHE_DIR``
   (everything built and compiled; ``--no-first-ever`` skips it);
 * ``folder_s_per_scan``: ``tailorme fit FOLDER`` on ``--folder`` scans in one call (one
@@ -66,8 +67,9 @@ def cold_runs(a, skins, template) -> dict:
 
     def fit(args, env=None) -> float:
         t = time.perf_counter()
-        res = subprocess.run([*cli, "fit", *map(str, args), "--sex", a.sex, "--pose", a.pose,
-                              "--device", a.device, *(["--model", a.model] if a.model else [])],
+        res = subprocess.run([*cli, "fit", "--sex", a.sex, "--pose", a.pose, "--device",
+                              a.device, *(["--model", a.model] if a.model else []),
+                              *map(str, args)],  # last: its --pose wins
                              capture_output=True, text=True, env={**os.environ, **(env or {})},
                              timeout=1800)
         if res.returncode not in (0, 3):
@@ -81,6 +83,9 @@ def cold_runs(a, skins, template) -> dict:
     fit([scan, "-o", tmp / "o1"])  # warms the caches of this machine
     out["cold_fit_s"] = float(np.median([fit([scan, "-o", tmp / f"c{k}"])
                                          for k in range(a.cold_runs)]))
+    if a.pose == "standing":  # the same scan without the pose step
+        out["cold_fit_keep_s"] = float(np.median([
+            fit([scan, "-o", tmp / f"k{k}", "--pose", "keep"]) for k in range(a.cold_runs)]))
     if a.folder:
         folder = tmp / "folder"
         for k in range(a.folder):

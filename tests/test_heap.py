@@ -8,7 +8,9 @@ import pytest
 PROBE = """
 import resource, sys
 import numpy as np
+from numpy._core.multiarray import _set_madvise_hugepage
 from tailorme import heap
+_set_madvise_hugepage(False)  # 4 KiB pages: the fault count does not depend on THP luck
 applied = heap.keep_freed() if sys.argv[1] == "keep" else False
 np.ones(5_000_000)  # 40 MB, as a decoder activation: allocated, touched, freed
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -33,7 +35,7 @@ def test_keep_freed_reuses_large_blocks():
     applied, kept = probe("keep")
     _, default = probe("default")
     assert applied == "True"
-    # glibc's default maps each 40 MB block afresh: hundreds of faults per allocation even
-    # with transparent huge pages (10k with 4 KiB pages); kept, it is reused
-    assert default > 500 and kept < default / 10, (kept, default)
+    # glibc's default maps each 40 MB block afresh: 10k faults per allocation; kept, the
+    # block is reused and hardly faults at all
+    assert default > 20_000 and kept < default / 10, (kept, default)
     assert probe("keep", {"TAILORME_KEEP_HEAP": "0"})[0] == "False"

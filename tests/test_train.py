@@ -146,7 +146,8 @@ def test_train_resume_after_kill_and_evaluate(pop, template, tmp_path):
     out = evaluate(ck, pop, "test", json_path=tmp_path / "eval.json",
                    png_path=tmp_path / "eval.png", template=template, n_quads=2)
     keys = ["sex", "split", "n_samples", "wrap_mae_mm", "skin_mae_mm", "max_vertex_error_mm",
-            "bt_diag_mean", "bt_offdiag_rms", "decoupling_wrap_mm", "decoupling_skin_mm"]
+            "bt_diag_mean", "bt_offdiag_rms", "decoupling_wrap_mm", "decoupling_skin_mm",
+            "swap_wrap_mae_mm", "swap_skin_mae_mm", "swap_recon_wrap_mae_mm"]
     assert all(k in out for k in keys)
     assert out["sex"] == "female" and out["split"] == "test" and out["n_samples"] == 2
     for k in keys[3:]:
@@ -159,6 +160,63 @@ def test_train_resume_after_kill_and_evaluate(pop, template, tmp_path):
     assert out["checkpoint"] == {"file": "model.safetensors", "sha256": ck.meta["sha256"]}
     assert json.loads((tmp_path / "eval.json").read_text())["n_samples"] == 2
     assert (tmp_path / "eval.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_latent_swap_and_tissue_response_equal_a_direct_computation(pop, template):
+    """The evaluation's decoupling numbers against the same computation written out by hand,
+    with the shipped network on a tiny product (one quadruplet of warped means)."""
+    import torch
+
+    from tailorme.core.template import N_WRAP
+    from tailorme.learn.data import SampleGenerator, population_hash, subject_arrays
+    from tailorme.learn.evaluate import latent_swap, tissue_latent_response
+    from tailorme.shape.model import TailorMe
+
+    net = TailorMe.load("female", template).net
+    subs = pop.split("train")[:3]
+    x, m = subject_arrays(subs, template)
+    gen = SampleGenerator(x, m, template, population_hash(subs, template))
+    xs, ms = gen.generate(*quadruplet_pairs(np.array([[0, 1, 2, 0]])))  # k, l, m, n
+    X, M = torch.from_numpy(xs), torch.from_numpy(ms.astype(np.float32))
+    out = latent_swap(net, X, M)
+    codes = [net.code(X[i:i + 1], M[i:i + 1])[0] for i in range(4)]  # km, kn, lm, ln
+    soft = torch.from_numpy(net.layout.part("soft"))
+    wrap, skin, rwrap = [], [], []
+    for target, skel_of, tissue_of in ((0, 1, 2), (1, 0, 3), (2, 3, 0), (3, 2, 1)):
+        c = codes[skel_of].clone()
+        c[soft] = codes[tissue_of][soft]
+        d = (net.decode(c[None])[0] - X[target]).double().abs() * 1000.0
+        wrap.append(float(d[:N_WRAP].mean()))
+        skin.append(float(d[N_WRAP:].mean()))
+        r = (net.decode(codes[target][None])[0] - X[target]).double().abs() * 1000.0
+        rwrap.append(float(r[:N_WRAP].mean()))
+    assert out["n"] == 4
+    assert out["wrap"] == pytest.approx(np.mean(wrap), rel=1e-4)
+    assert out["skin"] == pytest.approx(np.mean(skin), rel=1e-4)
+    assert out["recon_wrap"] == pytest.approx(np.mean(rwrap), rel=1e-4)
+    # a quadruplet of one sample: every swap is that sample's own code, so swap == recon
+    same = latent_swap(net, X[[1, 1, 1, 1]], M[[1, 1, 1, 1]])
+    assert same["wrap"] == pytest.approx(same["recon_wrap"], rel=1e-6)
+    assert same["skin"] == pytest.approx(same["recon_skin"], rel=1e-6)
+    with pytest.raises(ValueError, match="whole quadruplets"):
+        latent_swap(net, X[:3], M[:3])
+
+    resp = tissue_latent_response(net, X, M, template)
+    s = net.layout.slices["z_soft"]
+    assert len(resp["ratio"]["per_latent"]) == s.stop - s.start
+    code = net.code(X, M)
+    sd = code.std(0, unbiased=True)
+    outside = np.flatnonzero(~template.excluded_mask)
+    j = s.start + 5
+    dw = ds = 0.0
+    for sign in (1.0, -1.0):
+        c2 = code.clone()
+        c2[:, j] += sign * 2.0 * sd[j]
+        d = (net.decode(c2) - net.decode(code)).double().norm(dim=2).numpy() * 1000.0
+        dw += d[:, :N_WRAP].mean() / 2
+        ds += d[:, N_WRAP:][:, outside].mean() / 2
+    assert resp["ratio"]["per_latent"][5] == pytest.approx(dw / ds, rel=1e-4)
+    assert resp["ratio"]["worst"] >= resp["ratio"]["median"] >= 0.0
 
 
 def test_smoothness_loss_weighs_noise_not_offsets(template, mean):

@@ -18,7 +18,16 @@ machine.
   only the soft-tissue latents z_soft move by +-2 SD (SD per latent over the encoded split),
   and ``decoupling_skin_mm``, the mean displacement of the decoded skin outside E when only
   z_skel moves by +-2 SD (all latents of the part at once, both signs averaged; measurements
-  unchanged). Small ``decoupling_wrap_mm`` means the tissue latents leave the skeleton alone;
+  unchanged; kept under its name, without a reference to judge it by);
+* latent swap (the headline decoupling measure, ours): on the same quadruplets of
+  Cartesian-product samples, each sample decoded from the skeleton part of the code of the
+  sample sharing its skeleton and the soft-tissue part of the one sharing its tissue
+  (:func:`latent_swap`), against the true sample: ``swap_wrap_mae_mm``,
+  ``swap_skin_mae_mm``, ``swap_mae_mm``, with the reconstruction MAE of the same samples
+  beside them (``swap_recon_*``; the swap can be no better than that);
+* ``tissue_latent_wrap_to_skin``: per soft-tissue latent moved alone by +-2 SD, the ratio of
+  the decoded wrap's to the skin's mean displacement (:func:`tissue_latent_response`; median,
+  worst, per latent): "the tissue latents leave the skeleton alone" as a number;
 * ``population``: the split's recipe and hash, whether the hash equals the one recorded at
   training (``hash_matches``: the same bits; None when the checkpoint records none), and the
   largest difference of a subject's measurement from the one recorded at training
@@ -55,11 +64,12 @@ def _bt_stats(model, population, template, split: str, n_quads: int, seed: int) 
 
     subs = population.split(split)
     if len(subs) < 2:
-        return {}
+        return {}, {}
     x, m = subject_arrays(subs, template)
     gen = SampleGenerator(x, m, template, population_hash(subs, template))
     quads = epoch_quadruplets(len(subs), n_quads, seed, 0)
     xs, ms = gen.generate(*quadruplet_pairs(quads))
+    swap = latent_swap(model, torch.from_numpy(xs), torch.from_numpy(ms.astype(np.float32)))
     zs, zt = [], []
     for s in range(0, len(xs), 8):
         a, b = model.encode(torch.from_numpy(xs[s:s + 8]))
@@ -72,7 +82,7 @@ def _bt_stats(model, population, template, split: str, n_quads: int, seed: int) 
         d = torch.diagonal(c)
         off = ((c ** 2).sum() - (d ** 2).sum()) / max(c.numel() - d.numel(), 1)
         out[name] = {"diag_mean": float(d.mean()), "offdiag_rms": float(off.clamp_min(0).sqrt())}
-    return out
+    return out, swap
 
 
 @torch.no_grad()
@@ -93,6 +103,67 @@ def _decoupling(model, x: torch.Tensor, m: torch.Tensor, template, k: float = 2.
                         else d[:, N_WRAP:][:, outside].mean(1))
         res[region] = float(torch.stack(disp).mean())
     return res
+
+
+@torch.no_grad()
+def latent_swap(model, xs: torch.Tensor, ms: torch.Tensor, batch: int = 8) -> dict:
+    """Latent swap against the Cartesian ground truth (ours; issue 13): ``xs`` (4Q, 37143, 3)
+    samples of Q quadruplets in :func:`~.data.quadruplet_pairs` order (rows 4q + (km, kn, lm,
+    ln): skeleton of subject k or l, soft tissue of m or n), ``ms`` (4Q, 7) their
+    measurements. Each sample is decoded from the skeleton part (z_skel, m_skel) of the code
+    of the other sample with its skeleton and the soft-tissue part (z_soft, m_soft) of the
+    other with its tissue (X_kn from X_km and X_ln, and so for all four), and compared with
+    the true sample. -> ``{"wrap", "skin", "all"}`` swap MAE (Eq. 6, mm, mean over the 4Q
+    swaps), ``{"recon_wrap", "recon_skin", "recon_all"}`` the reconstruction MAE of the same
+    samples, and ``n``."""
+    net = getattr(model, "module", model)
+    if len(xs) % 4 or not len(xs):
+        raise ValueError(f"expected whole quadruplets (4Q rows), got {len(xs)}")
+    codes = torch.cat([net.code(xs[s:s + batch], ms[s:s + batch])
+                       for s in range(0, len(xs), batch)])
+    q = 4 * torch.arange(len(xs) // 4)[:, None]
+    skel_of = (q + torch.tensor([1, 0, 3, 2])).reshape(-1)   # same skeleton, other tissue
+    soft_of = (q + torch.tensor([2, 3, 0, 1])).reshape(-1)   # same tissue, other skeleton
+    soft = torch.from_numpy(net.layout.part("soft"))
+    swapped = codes[skel_of].clone()
+    swapped[:, soft] = codes[soft_of][:, soft]
+    out = {}
+    for name, c in (("", swapped), ("recon_", codes)):
+        d = torch.cat([(net.decode(c[s:s + batch]) - xs[s:s + batch]).double().abs()
+                       for s in range(0, len(c), batch)]) * 1000.0
+        out.update({f"{name}wrap": float(d[:, :N_WRAP].mean()),
+                    f"{name}skin": float(d[:, N_WRAP:].mean()), f"{name}all": float(d.mean())})
+    return {**out, "n": len(xs)}
+
+
+@torch.no_grad()
+def tissue_latent_response(model, x: torch.Tensor, m: torch.Tensor, template, k: float = 2.0,
+                           batch: int = 8) -> dict:
+    """Per soft-tissue latent (each entry of z_soft alone moved by +-``k`` SD over the encoded
+    ``x`` (B, 37143, 3), measurements ``m`` (B, 7), at most ``batch`` of them): the mean
+    Euclidean displacement of the decoded wrap and of the skin outside E, and their ratio
+    (wrap / skin: 0 when the latent leaves the skeleton alone). -> ``{"ratio": {"median",
+    "worst", "per_latent"}, "wrap_mm", "skin_mm"}`` (per latent lists)."""
+    net = getattr(model, "module", model)
+    code = net.code(x[:batch], m[:batch])
+    sd = (code.std(0, unbiased=True) if len(code) > 1 else torch.ones(code.shape[1]))
+    base = net.decode(code)
+    outside = torch.from_numpy(np.flatnonzero(~template.excluded_mask))
+    s = net.layout.slices["z_soft"]
+    wrap, skin = [], []
+    for j in range(s.start, s.stop):
+        dw = ds = 0.0
+        for sign in (1.0, -1.0):
+            c2 = code.clone()
+            c2[:, j] += sign * k * sd[j]
+            d = (net.decode(c2) - base).double().norm(dim=2) * 1000.0
+            dw += float(d[:, :N_WRAP].mean()) / 2
+            ds += float(d[:, N_WRAP:][:, outside].mean()) / 2
+        wrap.append(dw)
+        skin.append(ds)
+    ratio = np.asarray(wrap) / np.maximum(np.asarray(skin), 1e-12)
+    return {"ratio": {"median": float(np.median(ratio)), "worst": float(ratio.max()),
+                      "per_latent": ratio.tolist()}, "wrap_mm": wrap, "skin_mm": skin}
 
 
 @torch.no_grad()
@@ -148,8 +219,9 @@ def evaluate(checkpoint, population, split: str = "test", json_path=None, png_pa
     x, m = torch.from_numpy(xa.astype(np.float32)), torch.from_numpy(ma.astype(np.float32))
     err = reconstruction_errors(model, x, m)
     vert = err["vertex"].mean(0)  # (37143,) mean Euclidean error per vertex, mm
-    bt = _bt_stats(model, population, template, split, n_quads, seed)
+    bt, swap = _bt_stats(model, population, template, split, n_quads, seed)
     dec = _decoupling(model, x, m, template)
+    resp = tissue_latent_response(model, x, m, template)
 
     def sd(v):
         return float(np.std(v, ddof=1)) if len(v) > 1 else 0.0
@@ -175,6 +247,10 @@ def evaluate(checkpoint, population, split: str = "test", json_path=None, png_pa
         "bt_offdiag_rms": float(np.mean([v["offdiag_rms"] for v in bt.values()])) if bt else None,
         "bt": bt, "n_quads": n_quads if bt else 0,
         "decoupling_wrap_mm": dec["wrap"], "decoupling_skin_mm": dec["skin"],
+        "swap_wrap_mae_mm": swap.get("wrap"), "swap_skin_mae_mm": swap.get("skin"),
+        "swap_mae_mm": swap.get("all"), "swap_recon_wrap_mae_mm": swap.get("recon_wrap"),
+        "swap_recon_skin_mae_mm": swap.get("recon_skin"), "n_swaps": swap.get("n", 0),
+        "tissue_latent_wrap_to_skin": resp["ratio"],
         "checkpoint": {"file": name, "sha256": checkpoint.meta.get("sha256")},
         "population": {"recipe": recipe, "recipe_hash": recipe_hash(recipe) if recipe else None,
                        "hash": pop_hash,
