@@ -1,0 +1,47 @@
+"""Linear baselines (tailorme.learn.baselines) on small shapes whose answer is known."""
+
+import numpy as np
+import pytest
+
+from tailorme.errors import InvalidInputError
+from tailorme.learn.baselines import (PCA, SurfacePCA, evaluate_surface_pca, mae_mm,
+                                      max_vertex_error_mm)
+
+
+def low_rank(n=30, seed=0):
+    """Skins (n, 40, 3) of 3 modes, wraps (n, 25, 3) linear in the same coefficients, and 7
+    measurements linear in them: every map of the baseline is exact."""
+    rng = np.random.default_rng(seed)
+    z = rng.normal(size=(n, 3))
+    skins = 0.5 + (z @ rng.normal(size=(3, 120)) * 0.01).reshape(n, 40, 3)
+    wraps = 0.3 + (z @ rng.normal(size=(3, 75)) * 0.01).reshape(n, 25, 3)
+    meas = 0.8 + z @ rng.normal(size=(3, 7)) * 0.02
+    return skins, wraps, meas
+
+
+def test_pca_reconstructs_its_span_and_orders_by_variance():
+    skins, _, _ = low_rank()
+    p = PCA.fit(skins, 3)
+    assert np.allclose(p.basis @ p.basis.T, np.eye(3), atol=1e-12)
+    assert np.all(np.diff(p.sd) <= 0)
+    assert np.allclose(p.decode(p.encode(skins), (40, 3)), skins, atol=1e-12)
+    with pytest.raises(InvalidInputError, match="components"):
+        PCA.fit(skins, 30)
+
+
+def test_surface_pca_is_exact_on_linear_data_and_held_out_bodies():
+    skins, wraps, meas = low_rank(40)
+    model = SurfacePCA.fit(skins[:30], wraps[:30], meas[:30], k=3, ridge=0.0)
+    res = evaluate_surface_pca(model, skins[30:], wraps[30:], meas[30:])
+    assert res["skin_mae_mm"] < 1e-9 and res["fit_wrap_mae_mm"] < 1e-9
+    assert res["skin_from_measurements_mae_mm"] < 1e-9 and res["k"] == 3
+    # skin PCA (mean, 3 rows, 3 sds) + wrap PCA + measurements -> 3 + 3 (+ intercepts) -> 3
+    assert res["n_parameters"] == (120 + 360 + 3) + (75 + 225 + 3) + 8 * 3 + 4 * 3
+
+
+def test_metrics_against_a_direct_computation():
+    a = np.zeros((2, 3, 3))
+    b = a.copy()
+    b[0, 1] = [0.003, 0.004, 0.0]   # 5 mm at one vertex of one sample
+    assert mae_mm(a, b) == pytest.approx(1000 * 0.007 / 18)
+    assert max_vertex_error_mm(a, b) == pytest.approx(2.5)  # averaged over the 2 samples
