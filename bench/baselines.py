@@ -9,7 +9,11 @@ evaluates it and the shipped model of ``--sex`` on the test split:
 * ``fit_wrap_mae_mm``: the wrap inferred from the skin alone (PCA: regression from the skin's
   coefficients; network: ``Fitter`` fast fit, the inferred skeleton);
 * ``skin_from_measurements_mae_mm`` (PCA only: the seven measurements -> skin);
-* ``n_parameters`` and the time per body; one PCA row per ``--k``.
+* ``n_parameters`` and the time per body; one PCA row per ``--k``;
+* the linear factor model (:class:`~tailorme.learn.baselines.LinearFactorModel`, fitted on
+  the train subjects and ``--pairs`` random cross pairs of the product) and the network on
+  the Cartesian product of the test split (``evaluate``'s quadruplets): reconstruction
+  (``recon_*``) and latent swap (``swap_*``) MAE; the factor model's wrap from the skin.
 
     .venv/bin/python bench/baselines.py --population POP --sex female \\
         --json bench/results/baselines-female.json
@@ -27,8 +31,11 @@ import torch
 
 from tailorme.core.io import write_text_atomic
 from tailorme.core.template import N_WRAP, load_template
-from tailorme.learn.baselines import SurfacePCA, evaluate_surface_pca, mae_mm, max_vertex_error_mm
-from tailorme.learn.data import subject_arrays
+from tailorme.learn.baselines import (LinearFactorModel, SurfacePCA, evaluate_factor_model,
+                                      evaluate_surface_pca, mae_mm, max_vertex_error_mm)
+from tailorme.learn.data import (SampleGenerator, epoch_quadruplets, population_hash,
+                                 quadruplet_pairs, subject_arrays)
+from tailorme.learn.evaluate import latent_swap
 from tailorme.population.subjects import load_folder
 from tailorme.shape.fit import Fitter
 from tailorme.shape.model import TailorMe
@@ -63,6 +70,9 @@ def main(argv=None) -> int:
     p.add_argument("--k", type=int, nargs="+", default=[8, 24, 48, 96],
                    help="PCA component counts (the network: 96 free latents)")
     p.add_argument("--fits", type=int, default=10, help="test skins the network fits")
+    p.add_argument("--pairs", type=int, default=240, help="cross pairs (beside the subjects "
+                   "themselves) the linear factor model is fitted on")
+    p.add_argument("--quads", type=int, default=16, help="test quadruplets (evaluate's)")
     p.add_argument("--json")
     a = p.parse_args(argv)
     template = load_template()
@@ -80,13 +90,33 @@ def main(argv=None) -> int:
                                      "train_s": time.perf_counter() - t}
     model = TailorMe.load(a.sex, template)
     rows["tailorme"] = network_row(model, skins, wraps, xte, mte, min(a.fits, len(te)))
+
+    # the Cartesian product: the factor model on train pairs; swaps on evaluate's quadruplets
+    gen_tr = SampleGenerator(xtr, mtr, template, population_hash(tr, template))
+    rng = np.random.default_rng(0)
+    n = len(tr)
+    sk = np.r_[np.arange(n), rng.integers(n, size=a.pairs)]
+    ti = np.r_[np.arange(n), rng.integers(n, size=a.pairs)]
+    t = time.perf_counter()
+    xs_tr, _ = gen_tr.generate(sk, ti)
+    lf = LinearFactorModel.fit(xs_tr[:, :N_WRAP], xs_tr[:, N_WRAP:])
+    train_s = time.perf_counter() - t
+    gen_te = SampleGenerator(xte, mte, template, population_hash(te, template))
+    xs, ms = gen_te.generate(*quadruplet_pairs(epoch_quadruplets(len(te), a.quads, 0, 0)))
+    rows["linear_factor"] = {**evaluate_factor_model(lf, xs[:, :N_WRAP], xs[:, N_WRAP:]),
+                             "train_s": train_s, "n_train_samples": len(xs_tr)}
+    sw = latent_swap(model.net, torch.from_numpy(xs), torch.from_numpy(ms.astype(np.float32)))
+    rows["tailorme"].update({"swap_wrap_mae_mm": sw["wrap"], "swap_skin_mae_mm": sw["skin"],
+                             "recon_wrap_mae_mm": sw["recon_wrap"],
+                             "recon_skin_mae_mm": sw["recon_skin"], "n_swaps": sw["n"]})
     res = {"sex": a.sex, "n_train": len(tr), "n_test": len(te), "rows": rows,
            "population": pop.meta.get("recipe")}
     keys = ["skin_mae_mm", "max_skin_vertex_error_mm", "fit_wrap_mae_mm",
-            "max_wrap_vertex_error_mm", "skin_from_measurements_mae_mm", "n_parameters"]
-    print(f"{'model':<18}" + "".join(f"{k_[:22]:>24}" for k_ in keys))
+            "skin_from_measurements_mae_mm", "recon_wrap_mae_mm", "recon_skin_mae_mm",
+            "swap_wrap_mae_mm", "swap_skin_mae_mm", "n_parameters"]
+    print(f"{'model':<18}" + "".join(f"{k_.replace('_mae_mm', '')[:12]:>13}" for k_ in keys))
     for name, r in rows.items():
-        print(f"{name:<18}" + "".join(f"{r[k_]:>24.4g}" if k_ in r else f"{'-':>24}"
+        print(f"{name:<18}" + "".join(f"{r[k_]:>13.4g}" if k_ in r else f"{'-':>13}"
                                       for k_ in keys))
     if a.json:
         write_text_atomic(a.json, json.dumps(res, indent=1))

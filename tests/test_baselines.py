@@ -45,3 +45,35 @@ def test_metrics_against_a_direct_computation():
     b[0, 1] = [0.003, 0.004, 0.0]   # 5 mm at one vertex of one sample
     assert mae_mm(a, b) == pytest.approx(1000 * 0.007 / 18)
     assert max_vertex_error_mm(a, b) == pytest.approx(2.5)  # averaged over the 2 samples
+
+
+def product(n_subjects=6, seed=1):
+    """A Cartesian product whose layers are linear in a skeleton and a tissue factor:
+    wrap = f(skeleton), skin = g(skeleton) + h(tissue). The factor model is exact on it."""
+    rng = np.random.default_rng(seed)
+    a, b = rng.normal(size=(n_subjects, 2)), rng.normal(size=(n_subjects, 2))
+    U, G, H = (rng.normal(size=(2, d)) * 0.01 for d in (30, 45, 45))
+    pairs = [(i, j) for i in range(n_subjects) for j in range(n_subjects)]
+    wraps = np.stack([0.2 + (a[i] @ U).reshape(10, 3) for i, _ in pairs])
+    skins = np.stack([0.4 + (a[i] @ G + b[j] @ H).reshape(15, 3) for i, j in pairs])
+    return pairs, wraps, skins
+
+
+def test_factor_model_swaps_exactly_on_a_linear_product():
+    from tailorme.learn.baselines import LinearFactorModel, evaluate_factor_model
+    from tailorme.learn.data import quadruplet_pairs
+
+    pairs, wraps, skins = product()
+    model = LinearFactorModel.fit(wraps, skins, k_skel=2, k_soft=2)
+    index = {p: r for r, p in enumerate(pairs)}
+    skel, tissue = quadruplet_pairs(np.array([[0, 1, 2, 3], [4, 2, 5, 0]]))
+    rows = [index[(int(s), int(t))] for s, t in zip(skel, tissue)]
+    res = evaluate_factor_model(model, wraps[rows], skins[rows])
+    for k in ("recon_wrap_mae_mm", "recon_skin_mae_mm", "swap_wrap_mae_mm",
+              "swap_skin_mae_mm", "fit_wrap_mae_mm"):
+        assert res[k] < 1e-8, (k, res[k])
+    # a skin-only code mixes the factors when they are not separable: here they are
+    zs, zt = model.from_skin(skins[:3])
+    assert np.allclose(model.decode(zs, zt)[1], skins[:3], atol=1e-12)
+    with pytest.raises(ValueError, match="whole quadruplets"):
+        evaluate_factor_model(model, wraps[:3], skins[:3])

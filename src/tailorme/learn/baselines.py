@@ -8,6 +8,10 @@ as the network's (:func:`mae_mm`, :func:`max_vertex_error_mm`): the skin autoenc
 (projected onto k components and back), the wrap inferred from a skin (the fit-from-skin
 error), the skin made from the measurements.
 
+:class:`LinearFactorModel` is the linear analogue of the paper's decoupled latent, fitted on
+the Cartesian product: a skeleton code from a PCA of the wraps and a tissue code from a PCA of
+the skin left over, so that latent swaps can be compared with the network's.
+
 Arrays: skins (n, 23752, 3), wraps (n, 13391, 3), metres; measurements (n, 7), metres.
 """
 
@@ -108,6 +112,84 @@ class SurfacePCA:
         """(n, 23752, 3) skins made from (n, 7) measurements."""
         z = _apply(self.from_measurements, np.asarray(measurements, np.float64))
         return self.skin.decode(z, (-1, 3))
+
+
+@dataclass(frozen=True, eq=False)
+class LinearFactorModel:
+    """The linear analogue of the decoupled latent, fitted on Cartesian-product samples X_ab
+    (skeleton of subject a, soft tissue of subject b): a skeleton code z_s (PCA of the wraps)
+    and a tissue code z_t (PCA of what of the skin z_s does not explain):
+
+        wrap = W + U z_s,        skin = S + A z_s + B z_t.
+
+    Encoding a sample reads z_s off its wrap and z_t off the rest of its skin; from a skin
+    alone both come out of one least-squares solve (the fit-from-skin). A latent swap decodes
+    (z_s of one sample, z_t of another)."""
+
+    wrap_pca: PCA        # W, U (k_s rows)
+    skin_mean: np.ndarray  # S (D_skin,)
+    A: np.ndarray        # (k_s, D_skin)
+    tissue_pca: PCA      # B (k_t rows) on the skin residuals (mean ~0)
+
+    @classmethod
+    def fit(cls, wraps, skins, k_skel: int = 51, k_soft: int = 52) -> "LinearFactorModel":
+        """Fit on product samples: ``wraps`` (n, 13391, 3), ``skins`` (n, 23752, 3) of the
+        same rows; the default sizes are the network's skeleton (48 + 3) and soft-tissue
+        (48 + 4) code parts."""
+        wp = PCA.fit(wraps, min(k_skel, len(wraps) - 1))
+        zs = wp.encode(wraps)
+        s = np.asarray(skins, np.float64).reshape(len(skins), -1)
+        w = _lstsq(zs, s)                        # (k_s + 1, D): A and the mean S
+        resid = s - _apply(w, zs)
+        return cls(wp, w[-1], w[:-1], PCA.fit(resid, min(k_soft, len(s) - 1)))
+
+    @property
+    def n_parameters(self) -> int:
+        return int(sum(a.size for a in (self.wrap_pca.mean, self.wrap_pca.basis,
+                                        self.skin_mean, self.A, self.tissue_pca.mean,
+                                        self.tissue_pca.basis)))
+
+    def encode(self, wraps, skins) -> tuple[np.ndarray, np.ndarray]:
+        """(z_s (n, k_s), z_t (n, k_t)) of samples."""
+        zs = self.wrap_pca.encode(wraps)
+        s = np.asarray(skins, np.float64).reshape(len(skins), -1)
+        return zs, self.tissue_pca.encode(s - self.skin_mean - zs @ self.A)
+
+    def decode(self, zs, zt) -> tuple[np.ndarray, np.ndarray]:
+        """(wraps (n, 13391, 3), skins (n, 23752, 3)) of codes."""
+        wraps = self.wrap_pca.decode(zs, (-1, 3))
+        skins = (self.skin_mean + zs @ self.A
+                 + self.tissue_pca.decode(zt, (-1,)).reshape(len(zt), -1))
+        return wraps, skins.reshape(len(zt), -1, 3)
+
+    def from_skin(self, skins) -> tuple[np.ndarray, np.ndarray]:
+        """Codes of skins alone: least squares on [A; B] (the fit-from-skin)."""
+        s = np.asarray(skins, np.float64).reshape(len(skins), -1)
+        M = np.concatenate([self.A, self.tissue_pca.basis])       # (k_s + k_t, D)
+        rhs = s - self.skin_mean - self.tissue_pca.mean
+        z = np.linalg.lstsq(M.T, rhs.T, rcond=None)[0].T
+        k = len(self.A)
+        return z[:, :k], z[:, k:]
+
+
+def evaluate_factor_model(model: LinearFactorModel, wraps, skins) -> dict:
+    """On quadruplet rows (4Q, ...) in :func:`~.data.quadruplet_pairs` order: reconstruction,
+    latent swap (as :func:`~.evaluate.latent_swap` does it for the network) and the wrap from
+    the skin alone, mm."""
+    wraps, skins = np.asarray(wraps, np.float64), np.asarray(skins, np.float64)
+    if len(wraps) % 4 or not len(wraps):
+        raise ValueError(f"expected whole quadruplets (4Q rows), got {len(wraps)}")
+    zs, zt = model.encode(wraps, skins)
+    rw, rs = model.decode(zs, zt)
+    q = 4 * np.arange(len(wraps) // 4)[:, None]
+    skel_of = (q + np.array([1, 0, 3, 2])).reshape(-1)
+    soft_of = (q + np.array([2, 3, 0, 1])).reshape(-1)
+    sw, ss = model.decode(zs[skel_of], zt[soft_of])
+    fw, _ = model.decode(*model.from_skin(skins))
+    return {"recon_wrap_mae_mm": mae_mm(rw, wraps), "recon_skin_mae_mm": mae_mm(rs, skins),
+            "swap_wrap_mae_mm": mae_mm(sw, wraps), "swap_skin_mae_mm": mae_mm(ss, skins),
+            "fit_wrap_mae_mm": mae_mm(fw, wraps), "n_parameters": model.n_parameters,
+            "n_swaps": len(wraps)}
 
 
 def mae_mm(pred: np.ndarray, truth: np.ndarray) -> float:
