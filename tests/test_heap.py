@@ -8,9 +8,7 @@ import pytest
 PROBE = """
 import resource, sys
 import numpy as np
-from numpy._core.multiarray import _set_madvise_hugepage
 from tailorme import heap
-_set_madvise_hugepage(False)  # 4 KiB pages: the fault count does not depend on THP luck
 applied = heap.keep_freed() if sys.argv[1] == "keep" else False
 np.ones(5_000_000)  # 40 MB, as a decoder activation: allocated, touched, freed
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -25,8 +23,10 @@ print(applied, faults)
 def probe(mode: str, env=None) -> tuple[str, int]:
     import os
 
+    # numpy's huge-page advice off: 4 KiB pages, so the fault count does not depend on THP
+    env = {**os.environ, "NUMPY_MADVISE_HUGEPAGE": "0", **(env or {})}
     out = subprocess.run([sys.executable, "-c", PROBE, mode], capture_output=True, text=True,
-                         check=True, env={**os.environ, **(env or {})}).stdout.split()
+                         check=True, env=env).stdout.split()
     return out[0], int(out[1])
 
 
