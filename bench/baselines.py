@@ -10,6 +10,9 @@ evaluates it and the shipped model of ``--sex`` on the test split:
   coefficients; network: ``Fitter`` fast fit, the inferred skeleton);
 * ``skin_from_measurements_mae_mm`` (PCA only: the seven measurements -> skin);
 * ``n_parameters`` and the time per body; one PCA row per ``--k``;
+* ``edit_motion_mm``: the mean skin displacement of the legs and of the arms when the arms
+  are made 38 mm shorter (paper Fig. 10: PCA moves the legs; the network's edit local, with
+  its region weights, and global, without);
 * the linear factor model (:class:`~tailorme.learn.baselines.LinearFactorModel`, fitted on
   the train subjects and ``--pairs`` random cross pairs of the product) and the network on
   the Cartesian product of the test split (``evaluate``'s quadruplets): reconstruction
@@ -32,13 +35,37 @@ import torch
 from tailorme.core.io import write_text_atomic
 from tailorme.core.template import N_WRAP, load_template
 from tailorme.learn.baselines import (LinearFactorModel, SurfacePCA, evaluate_factor_model,
-                                      evaluate_surface_pca, mae_mm, max_vertex_error_mm)
+                                      evaluate_surface_pca, mae_mm, max_vertex_error_mm,
+                                      region_motion_mm)
+from tailorme.learn.latent import DEFAULT_LAYOUT
+from tailorme.shape.edit import body_regions, leg_skin_vertices
+
+#: The paper's Fig. 10 edit: the arms 38 mm shorter.
+ARM_EDIT_M = -0.038
 from tailorme.learn.data import (SampleGenerator, epoch_quadruplets, population_hash,
                                  quadruplet_pairs, subject_arrays)
 from tailorme.learn.evaluate import latent_swap
 from tailorme.population.subjects import load_folder
 from tailorme.shape.fit import Fitter
 from tailorme.shape.model import TailorMe
+
+
+def network_edit_motion(model, x, m, regions: dict, n: int) -> dict:
+    """Mean skin displacement per region of the -38 mm arm edit by delta manipulation on the
+    codes of ``n`` test subjects (their true layers encoded), local and global (the region
+    weights off): the paper's Fig. 10 comparison."""
+    from tailorme.shape.edit import EditRequest, Editor
+
+    ed, req = Editor(model), EditRequest(changes={"arm_length": ARM_EDIT_M})
+    codes = model.encode(x[:n], m[:n])
+    out = {}
+    for name, local in (("local", True), ("global", False)):
+        rows = []
+        for code, skin in zip(codes, x[:n, N_WRAP:]):
+            res = ed(code, req, scan=skin, local=local, stitch_head=False)
+            rows.append(region_motion_mm(res.layers.skin - skin, regions))
+        out[name] = {k: float(np.mean([r[k] for r in rows])) for k in regions}
+    return out
 
 
 def network_row(model, skins, wraps, x, m, n_fit: int) -> dict:
@@ -82,14 +109,18 @@ def main(argv=None) -> int:
     xte, mte = subject_arrays(te, template)
     skins_tr, wraps_tr = xtr[:, N_WRAP:], xtr[:, :N_WRAP]
     skins, wraps = xte[:, N_WRAP:], xte[:, :N_WRAP]
+    regions = {"legs": leg_skin_vertices(template), "arms": body_regions(template)["arms"]}
+    edit = (DEFAULT_LAYOUT.measurements.index("arm_length"), ARM_EDIT_M, regions)
     rows = {}
     for k in sorted({min(k, len(tr) - 1) for k in a.k}):
         t = time.perf_counter()
         pca = SurfacePCA.fit(skins_tr, wraps_tr, mtr, k=k)
-        rows[f"surface_pca_k{k}"] = {**evaluate_surface_pca(pca, skins, wraps, mte),
+        rows[f"surface_pca_k{k}"] = {**evaluate_surface_pca(pca, skins, wraps, mte, edit),
                                      "train_s": time.perf_counter() - t}
     model = TailorMe.load(a.sex, template)
     rows["tailorme"] = network_row(model, skins, wraps, xte, mte, min(a.fits, len(te)))
+    rows["tailorme"]["edit_motion_mm"] = network_edit_motion(model, xte, mte, regions,
+                                                             min(a.fits, len(te)))
 
     # the Cartesian product: the factor model on train pairs; swaps on evaluate's quadruplets
     gen_tr = SampleGenerator(xtr, mtr, template, population_hash(tr, template))
@@ -118,6 +149,12 @@ def main(argv=None) -> int:
     for name, r in rows.items():
         print(f"{name:<18}" + "".join(f"{r[k_]:>13.4g}" if k_ in r else f"{'-':>13}"
                                       for k_ in keys))
+    print("arm length -38 mm, mean skin motion (legs / arms):")
+    for name, r in rows.items():
+        em = r.get("edit_motion_mm", {})
+        for label, mo in ([("", em)] if "legs" in em else list(em.items())):
+            print(f"  {name + (' ' + label if label else ''):<22} {mo['legs']:7.2f} / "
+                  f"{mo['arms']:7.2f} mm")
     if a.json:
         write_text_atomic(a.json, json.dumps(res, indent=1))
     return 0

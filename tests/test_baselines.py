@@ -77,3 +77,21 @@ def test_factor_model_swaps_exactly_on_a_linear_product():
     assert np.allclose(model.decode(zs, zt)[1], skins[:3], atol=1e-12)
     with pytest.raises(ValueError, match="whole quadruplets"):
         evaluate_factor_model(model, wraps[:3], skins[:3])
+
+
+def test_slider_edit_of_the_linear_model_and_region_motion():
+    skins, wraps, meas = low_rank(40)
+    model = SurfacePCA.fit(skins, wraps, meas, k=3, ridge=0.0)
+    m2 = meas[:1].copy()
+    m2[0, 1] += 0.01
+    direct = model.skin_from_measurements(m2) - model.skin_from_measurements(meas[:1])
+    assert np.allclose(model.skin_change(1, 0.01), direct[0], atol=1e-12)
+    from tailorme.learn.baselines import region_motion_mm
+
+    change = np.zeros((40, 3))
+    change[:10, 0] = 0.002  # 2 mm on the first ten vertices
+    assert region_motion_mm(change, {"a": np.arange(10), "b": np.arange(10, 40),
+                                     "all": np.arange(40)}) == pytest.approx(
+        {"a": 2.0, "b": 0.0, "all": 0.5})
+    res = evaluate_surface_pca(model, skins, wraps, meas, edit=(1, 0.01, {"a": np.arange(5)}))
+    assert set(res["edit_motion_mm"]) == {"a"}

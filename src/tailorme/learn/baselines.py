@@ -108,6 +108,12 @@ class SurfacePCA:
         z = self.skin.encode(skins) / self.skin.sd
         return self.wrap.decode(_apply(self.to_wrap, z), (-1, 3))
 
+    def skin_change(self, index: int, delta: float) -> np.ndarray:
+        """(23752, 3) change of every skin made from measurements when measurement ``index``
+        changes by ``delta`` metres and the others are held (the map is linear: the same for
+        every body; BodyVisualizer's slider edit)."""
+        return (delta * self.from_measurements[int(index)] @ self.skin.basis).reshape(-1, 3)
+
     def skin_from_measurements(self, measurements) -> np.ndarray:
         """(n, 23752, 3) skins made from (n, 7) measurements."""
         z = _apply(self.from_measurements, np.asarray(measurements, np.float64))
@@ -203,8 +209,12 @@ def max_vertex_error_mm(pred: np.ndarray, truth: np.ndarray) -> float:
                  .mean(0).max())
 
 
-def evaluate_surface_pca(model: SurfacePCA, skins, wraps, measurements) -> dict:
-    """The baseline's figures on a held-out split (the network's metric definitions)."""
+def evaluate_surface_pca(model: SurfacePCA, skins, wraps, measurements,
+                         edit: tuple | None = None) -> dict:
+    """The baseline's figures on a held-out split (the network's metric definitions).
+    ``edit`` = (measurement index, change m, {region: skin vertex indices}): the mean skin
+    displacement per region of that slider edit (``edit_motion_mm``; the paper's Fig. 10
+    shortens the arms by 38 mm and looks at the legs)."""
     t = time.perf_counter()
     rec = model.reconstruct(skins)
     autoencode_s = (time.perf_counter() - t) / len(skins)
@@ -215,4 +225,13 @@ def evaluate_surface_pca(model: SurfacePCA, skins, wraps, measurements) -> dict:
             "max_wrap_vertex_error_mm": max_vertex_error_mm(wr, wraps),
             "skin_from_measurements_mae_mm": mae_mm(fm, skins),
             "n_parameters": model.n_parameters, "k": model.skin.k,
-            "autoencode_s_per_skin": autoencode_s}
+            "autoencode_s_per_skin": autoencode_s,
+            **({} if edit is None else {"edit_motion_mm": region_motion_mm(
+                model.skin_change(edit[0], edit[1]), edit[2])})}
+
+
+def region_motion_mm(change: np.ndarray, regions: dict) -> dict:
+    """Mean Euclidean displacement (mm) of a (23752, 3) skin change over each region's
+    vertices."""
+    d = 1000.0 * np.linalg.norm(np.asarray(change), axis=-1)
+    return {k: float(d[..., np.asarray(v)].mean()) for k, v in regions.items()}
