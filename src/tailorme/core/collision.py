@@ -305,11 +305,12 @@ class CollisionResolver:
             a_idx, f_idx = np.flatnonzero(act), np.flatnonzero(~act)
             B_a = B[a_idx]
             solver = SPDSolver(B_a[:, a_idx] + sp.diags(q[a_idx]), backend=TRANSIENT)
+            lr = np.linalg.norm(rest, axis=1)  # the rest changes once per outer iteration
             for _ in range(self.inner):
                 # local step: R_i L x_bar_i with R_i the best rotation onto the current
                 # Laplacian (for one vector: the rest length along the current direction)
                 cur = Minv @ (Lc @ x)
-                lc, lr = np.linalg.norm(cur, axis=1), np.linalg.norm(rest, axis=1)
+                lc = np.linalg.norm(cur, axis=1)
                 scale = np.clip(lc, lo * lr, hi * lr) / np.maximum(lc, 1e-300)
                 tgt = np.where((lc > 1e-12)[:, None], cur * scale[:, None], rest)
                 # pi_S (Eq. 10): onto `margin` beneath the plane if not already deeper
