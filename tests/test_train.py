@@ -153,6 +153,8 @@ def test_train_resume_after_kill_and_evaluate(pop, template, tmp_path):
     for k in keys[3:]:
         assert np.isfinite(out[k]), k
     assert 0 < out["wrap_mae_mm"] < 100 and out["max_vertex_error_mm"] >= out["skin_mae_mm"]
+    assert out["n_swaps"] == 8 and out["swap_wrap_mae_mm"] > 0  # 2 quadruplets
+    assert len(out["tissue_latent_wrap_to_skin"]["per_latent"]) == 48  # every z_soft entry
     # the checkpoint names its population by split hashes (no recipe: a population of its own)
     trained = ck.provenance["population"]
     assert trained["recipe"] is None and trained["counts"] == {"train": 4, "val": 1, "test": 2}
@@ -201,13 +203,13 @@ def test_latent_swap_and_tissue_response_equal_a_direct_computation(pop, templat
     with pytest.raises(ValueError, match="whole quadruplets"):
         latent_swap(net, X[:3], M[:3])
 
-    resp = tissue_latent_response(net, X, M, template)
     s = net.layout.slices["z_soft"]
-    assert len(resp["ratio"]["per_latent"]) == s.stop - s.start
+    j = s.start + 5
+    resp = tissue_latent_response(net, X, M, template, latents=[j, s.start])
+    assert len(resp["ratio"]["per_latent"]) == 2
     code = net.code(X, M)
     sd = code.std(0, unbiased=True)
     outside = np.flatnonzero(~template.excluded_mask)
-    j = s.start + 5
     dw = ds = 0.0
     for sign in (1.0, -1.0):
         c2 = code.clone()
@@ -215,7 +217,7 @@ def test_latent_swap_and_tissue_response_equal_a_direct_computation(pop, templat
         d = (net.decode(c2) - net.decode(code)).double().norm(dim=2).numpy() * 1000.0
         dw += d[:, :N_WRAP].mean() / 2
         ds += d[:, N_WRAP:][:, outside].mean() / 2
-    assert resp["ratio"]["per_latent"][5] == pytest.approx(dw / ds, rel=1e-4)
+    assert resp["ratio"]["per_latent"][0] == pytest.approx(dw / ds, rel=1e-4)
     assert resp["ratio"]["worst"] >= resp["ratio"]["median"] >= 0.0
 
 

@@ -138,12 +138,13 @@ def latent_swap(model, xs: torch.Tensor, ms: torch.Tensor, batch: int = 8) -> di
 
 @torch.no_grad()
 def tissue_latent_response(model, x: torch.Tensor, m: torch.Tensor, template, k: float = 2.0,
-                           batch: int = 8) -> dict:
+                           batch: int = 8, latents=None) -> dict:
     """Per soft-tissue latent (each entry of z_soft alone moved by +-``k`` SD over the encoded
     ``x`` (B, 37143, 3), measurements ``m`` (B, 7), at most ``batch`` of them): the mean
     Euclidean displacement of the decoded wrap and of the skin outside E, and their ratio
     (wrap / skin: 0 when the latent leaves the skeleton alone). -> ``{"ratio": {"median",
-    "worst", "per_latent"}, "wrap_mm", "skin_mm"}`` (per latent lists)."""
+    "worst", "per_latent"}, "wrap_mm", "skin_mm"}`` (per latent lists; ``latents``: code
+    indices instead of all of z_soft)."""
     net = getattr(model, "module", model)
     code = net.code(x[:batch], m[:batch])
     sd = (code.std(0, unbiased=True) if len(code) > 1 else torch.ones(code.shape[1]))
@@ -151,7 +152,7 @@ def tissue_latent_response(model, x: torch.Tensor, m: torch.Tensor, template, k:
     outside = torch.from_numpy(np.flatnonzero(~template.excluded_mask))
     s = net.layout.slices["z_soft"]
     wrap, skin = [], []
-    for j in range(s.start, s.stop):
+    for j in (range(s.start, s.stop) if latents is None else latents):
         dw = ds = 0.0
         for sign in (1.0, -1.0):
             c2 = code.clone()
