@@ -82,8 +82,8 @@ def _card(model: Optional[Path], sex: Sex):
     return card
 
 
-def _pipeline(card, device: str, method: str, collisions: str, bones: bool = True, edit=None,
-              unpose: bool = False):
+def _pipeline(card, device: str, method: str, collisions: str, bones: bool = True,
+              edit=None):
     from ..core.template import load_template
     from ..shape.fit import FitConfig
     from ..shape.model import TailorMe
@@ -98,7 +98,7 @@ def _pipeline(card, device: str, method: str, collisions: str, bones: bool = Tru
     m = TailorMe.load(card.path, load_template(), device=device)
     return Pipeline(m, FitConfig(method=method),
                     PostConfig(collision=POST_COLLISION.replace(mode=collisions), bones=bones),
-                    edit, unpose=unpose)
+                    edit)
 
 
 def _write_outcome(out: Path, stem: str, oc, template, fmt: str) -> list[Path]:
@@ -332,8 +332,7 @@ def fit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="SC
                     lambda pipe, scan, p, unpose: pipe.fit(scan, progress=p, unpose=unpose),
                     describe)
     return _batch_or_one("fit", skins, out, json_path, allow_poor, t0,
-                         lambda: _pipeline(card, device, method, collisions,
-                                           unpose=pose == "standing"), one)
+                         lambda: _pipeline(card, device, method, collisions), one)
 
 
 _MEAS_HELP = "change in metres (within +-4 population SD)"
@@ -406,8 +405,7 @@ def edit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="S
                                                             unpose=unpose), describe)
     return _batch_or_one("edit", skins, out, json_path, allow_poor, t0,
                          lambda: _pipeline(card, device, method, collisions,
-                                           edit=EditConfig(hold=hold, local=local),
-                                           unpose=pose == "standing"), one)
+                                           edit=EditConfig(hold=hold, local=local)), one)
 
 
 def _body_bytes(template, fmt: str, bones: bool) -> float:

@@ -56,23 +56,27 @@ def _subjects(population, split: str):
     return subs
 
 
-@torch.no_grad()
-def _bt_stats(model, population, template, split: str, n_quads: int, seed: int) -> dict:
+def _quadruplet_samples(subs, x, m, template, n_quads: int, seed: int):
+    """(xs (4Q, 37143, 3) float32, ms (4Q, 7) float32) tensors: Cartesian-product samples of
+    ``n_quads`` quadruplets of the subjects ``subs`` (their samples ``x`` and measurements
+    ``m``; rows as :func:`~.data.quadruplet_pairs`), or None with fewer than two subjects."""
     from .data import SampleGenerator, epoch_quadruplets, population_hash, quadruplet_pairs
-    from .data import subject_arrays
+
+    if len(subs) < 2:
+        return None
+    gen = SampleGenerator(x, m, template, population_hash(subs, template))
+    xs, ms = gen.generate(*quadruplet_pairs(epoch_quadruplets(len(subs), n_quads, seed, 0)))
+    return torch.from_numpy(xs), torch.from_numpy(ms.astype(np.float32))
+
+
+@torch.no_grad()
+def _bt_stats(model, xs: torch.Tensor) -> dict:
+    """The four quadruplet cross-correlation matrices (Eq. 4) of the product samples ``xs``."""
     from .latent import PAIRS, cross_correlation, split_quadruplets
 
-    subs = population.split(split)
-    if len(subs) < 2:
-        return {}, {}
-    x, m = subject_arrays(subs, template)
-    gen = SampleGenerator(x, m, template, population_hash(subs, template))
-    quads = epoch_quadruplets(len(subs), n_quads, seed, 0)
-    xs, ms = gen.generate(*quadruplet_pairs(quads))
-    swap = latent_swap(model, torch.from_numpy(xs), torch.from_numpy(ms.astype(np.float32)))
     zs, zt = [], []
     for s in range(0, len(xs), 8):
-        a, b = model.encode(torch.from_numpy(xs[s:s + 8]))
+        a, b = model.encode(xs[s:s + 8])
         zs.append(a)
         zt.append(b)
     parts = {"skel": split_quadruplets(torch.cat(zs)), "soft": split_quadruplets(torch.cat(zt))}
@@ -82,7 +86,7 @@ def _bt_stats(model, population, template, split: str, n_quads: int, seed: int) 
         d = torch.diagonal(c)
         off = ((c ** 2).sum() - (d ** 2).sum()) / max(c.numel() - d.numel(), 1)
         out[name] = {"diag_mean": float(d.mean()), "offdiag_rms": float(off.clamp_min(0).sqrt())}
-    return out, swap
+    return out
 
 
 @torch.no_grad()
@@ -220,7 +224,9 @@ def evaluate(checkpoint, population, split: str = "test", json_path=None, png_pa
     x, m = torch.from_numpy(xa.astype(np.float32)), torch.from_numpy(ma.astype(np.float32))
     err = reconstruction_errors(model, x, m)
     vert = err["vertex"].mean(0)  # (37143,) mean Euclidean error per vertex, mm
-    bt, swap = _bt_stats(model, population, template, split, n_quads, seed)
+    quads = _quadruplet_samples(subs, xa, ma, template, n_quads, seed)
+    bt = _bt_stats(model, quads[0]) if quads is not None else {}
+    swap = latent_swap(model, *quads) if quads is not None else {}
     dec = _decoupling(model, x, m, template)
     resp = tissue_latent_response(model, x, m, template)
 
