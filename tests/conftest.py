@@ -45,7 +45,7 @@ def pytest_xdist_auto_num_workers(config):
 #: ``--dist loadfile`` (pyproject.toml) they start first, so that no worker is left running a
 #: long file alone at the end.
 HEAVY_FIRST = ("test_cli_fit.py", "test_view.py", "test_cli.py", "test_anny_population.py",
-               "test_inference.py", "test_train.py", "test_register.py")
+               "test_inference.py", "test_train.py", "test_register.py", "test_report.py")
 
 
 def pytest_collection_modifyitems(config, items):

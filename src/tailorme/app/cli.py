@@ -30,7 +30,7 @@ import typer
 from ..core.sex import Sex
 from .. import heap
 from ..errors import InvalidInputError
-from . import cli_learn, cli_register, runner
+from . import cli_learn, cli_register, cli_report, runner
 from .view import view_cmd
 from .options import (ALLOW_POOR, COLL, DEVICE, FORMAT, JSON, METHOD, MODEL, NO_REGISTER, POSE,
                       POSES, SEX,
@@ -486,6 +486,7 @@ def sample_cmd(out: Path = typer.Option(..., "-o", "--out", help="output folder"
 
 cli_learn.register(app)
 cli_register.register(app)  # tailorme register (app/cli_register.py)
+cli_report.register(app)  # tailorme report (app/cli_report.py)
 app.command("view")(view_cmd)  # tailorme view (app/view.py; viser is imported when it runs)
 
 

@@ -172,7 +172,9 @@ def train_cmd(
         init: Optional[Path] = typer.Option(None, "--init", help="start from this model "
                                             "checkpoint's weights and statistics (fine-tune)"),
         smooth: float = typer.Option(0.0, "--smooth", help="weight of the smoothness term "
-                                     "(uniform Laplacian of the decoded layers' error; 0: off)")):
+                                     "(uniform Laplacian of the decoded layers' error; 0: off)"),
+        no_inject: bool = typer.Option(False, "--no-inject", help="ablation: the seven "
+                                       "measurements are not injected into the code")):
     """Train a TailorMe model (resumable; under torchrun one process per rank, DDP)."""
     from ..core.template import load_template
     from ..learn.train import TrainConfig, train
@@ -183,7 +185,7 @@ def train_cmd(
                       max_steps=max_steps, seed=seed, checkpoint_every=checkpoint_every,
                       num_workers=workers, cache_dir=str(cache) if cache else None,
                       device=device, quiet=quiet, normalize_by_batch=normalize_by_batch,
-                      init=str(init) if init else None, smooth=smooth)
+                      init=str(init) if init else None, smooth=smooth, inject=not no_inject)
     cfg.resolved()  # every setting checked before the population is read
     if out.exists() and not out.is_dir():
         raise InvalidInputError(f"--out {out}: exists and is not a folder")

@@ -40,6 +40,12 @@ class ModelConfig:
     channels: tuple[int, ...] = (32, 32, 32, 64)
     spiral_length: int = 9
     layout: LatentLayout = DEFAULT_LAYOUT
+    #: False: the ablation without measurement injection (issue 13): the code still carries
+    #: the measurements (so the latent Gaussian relates them to the latents) but the decoder
+    #: reads them as zero, i.e. sees the encoder's latents only; same architecture and
+    #: parameter count. Such a model edits only along the population regression
+    #: (``EditConfig(direction="conditional")``).
+    inject_measurements: bool = True
 
     @property
     def n_skel(self) -> int:
@@ -75,10 +81,13 @@ class ModelConfig:
         """Flat keys (channels, spiral_length, n_skel, n_soft, n_skel_meas, n_soft_meas,
         measurements), the format every checkpoint holds."""
         lay = self.layout
-        return json.dumps({"channels": list(self.channels), "spiral_length": self.spiral_length,
-                           "n_skel": lay.n_skel, "n_soft": lay.n_soft,
-                           "n_skel_meas": lay.n_skel_meas, "n_soft_meas": lay.n_soft_meas,
-                           "measurements": list(lay.measurements)}, sort_keys=True)
+        d = {"channels": list(self.channels), "spiral_length": self.spiral_length,
+             "n_skel": lay.n_skel, "n_soft": lay.n_soft,
+             "n_skel_meas": lay.n_skel_meas, "n_soft_meas": lay.n_soft_meas,
+             "measurements": list(lay.measurements)}
+        if not self.inject_measurements:   # absent in the checkpoints written before it
+            d["inject_measurements"] = False
+        return json.dumps(d, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> "ModelConfig":
@@ -87,7 +96,8 @@ class ModelConfig:
         if len(names) != k + int(d["n_soft_meas"]):
             raise ValueError("measurements must name n_skel_meas + n_soft_meas entries")
         layout = LatentLayout(int(d["n_skel"]), int(d["n_soft"]), names[:k], names[k:])
-        return cls(tuple(d["channels"]), int(d["spiral_length"]), layout)
+        return cls(tuple(d["channels"]), int(d["spiral_length"]), layout,
+                   bool(d.get("inject_measurements", True)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -283,6 +293,10 @@ class TailorMeNet(nn.Module):
         self.register_buffer("x_std", torch.full((n, 3), 0.01))
         self.register_buffer("m_mean", torch.zeros(m))
         self.register_buffer("m_std", torch.ones(m))
+        mask = torch.ones(cfg.n_code)
+        for part in ("m_skel", "m_soft"):
+            mask[self.layout.slices[part]] = 0.0
+        self.register_buffer("_latent_mask", mask, persistent=False)
 
     # statistics ------------------------------------------------------------------------------
 
@@ -346,6 +360,8 @@ class TailorMeNet(nn.Module):
         """(B, 103) -> (B, N, 3) metres."""
         if code.ndim != 2 or code.shape[1] != self.config.n_code:
             raise ValueError(f"code must be (B, {self.config.n_code}), got {tuple(code.shape)}")
+        if not self.config.inject_measurements:
+            code = code * self._latent_mask
         h = self.dec_lin(code).reshape(code.shape[0], self.n_coarse, -1)
         for l in range(len(self.dec) - 1, -1, -1):
             h = F.elu(self.dec[l](self.up[l](h)))

@@ -56,9 +56,9 @@ SEX_DEFAULTS = {
 }
 #: Settings that define a run; resuming with different values is refused.
 RUN_KEYS = ("sex", "lr", "beta", "lam", "seed", "quads_per_batch", "steps_per_epoch",
-            "normalize_by_batch", "init", "smooth")
+            "normalize_by_batch", "init", "smooth", "inject")
 #: Values of run settings added later, for states written before them.
-RUN_DEFAULTS = {"init": None, "smooth": 0.0}
+RUN_DEFAULTS = {"init": None, "smooth": 0.0, "inject": True}
 TRAIN_COLUMNS = ["kind", "step", "epoch", "batch", "loss", "recon", "recon_mm", "bt",
                  "bt_skel_k", "bt_skel_l", "bt_soft_m", "bt_soft_n", "samples_per_s",
                  "val_mae_mm", "val_wrap_mae_mm", "val_skin_mae_mm", "time", "smooth"]
@@ -90,6 +90,8 @@ class TrainConfig:
     init: str | None = None
     #: weight of the smoothness term L_S (:func:`smoothness_loss`; 0: the paper's loss)
     smooth: float = 0.0
+    #: False: the ablation without measurement injection (``ModelConfig.inject_measurements``)
+    inject: bool = True
 
     def resolved(self) -> "TrainConfig":
         """The config with the paper's values filled in; every setting checked (one line)."""
@@ -101,10 +103,12 @@ class TrainConfig:
             v = getattr(out, name)
             if v is not None and v < low:
                 raise InvalidInputError(f"{name} must be at least {low}, got {v}")
-        for name in ("lr", "beta", "lam"):
+        for name in ("lr", "lam"):
             v = getattr(out, name)
             if not (np.isfinite(v) and v > 0):
                 raise InvalidInputError(f"{name} must be a positive number, got {v}")
+        if not (np.isfinite(out.beta) and out.beta >= 0):   # 0: the ablation without L_Q
+            raise InvalidInputError(f"beta must be 0 or a positive number, got {out.beta}")
         if not (np.isfinite(out.smooth) and out.smooth >= 0):
             raise InvalidInputError(f"smooth must be 0 or a positive number, got {out.smooth}")
         if out.init is not None and not Path(out.init).is_file():
@@ -312,7 +316,7 @@ def train(config: TrainConfig, population, template, out_dir, *, command=None,
     ds = make_dataset(population, template, cfg.quads_per_batch, cfg.steps_per_epoch,
                       cfg.seed, rank, world, cfg.cache_dir)
     torch.manual_seed(cfg.seed)
-    model = TailorMeNet(H.hierarchy(template), ModelConfig())
+    model = TailorMeNet(H.hierarchy(template), ModelConfig(inject_measurements=cfg.inject))
     g = ds.gen
     model.set_statistics(g.samples.mean(0), g.samples.std(0), g.measurements.mean(0),
                          g.measurements.std(0))

@@ -219,6 +219,9 @@ class Editor:
 
     def __init__(self, model, config: EditConfig | None = None):
         self.model, self.config = model, config or EditConfig()
+        if self.config.direction == "injected" and not model.net.config.inject_measurements:
+            raise InvalidInputError("this model does not inject its measurements (an "
+                                    "ablation): edit it with direction 'conditional'")
         self.template = model.template
         self._stitcher = None
 
