@@ -14,6 +14,7 @@ import torch
 
 from cli_run import one_line_error, run
 from tailorme.core.template import N_WRAP
+from tailorme.report.build import QUICK_SEED, QUICK_SUBJECTS
 from tailorme.report.experiments import PAPER, QUICK
 from tailorme.report.page import PAPER_ROW, TABLES, cell_text, value
 
@@ -21,7 +22,8 @@ from tailorme.report.page import PAPER_ROW, TABLES, cell_text, value
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
-    res = run("report", "--quick", "--sex", "female", "--out", out, timeout=900)
+    # --out=PATH: the absolute path inside a token must not reach the report either
+    res = run("report", "--quick", "--sex", "female", f"--out={out}", timeout=900)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip().endswith("report.html")
     return out, json.loads((out / "report.json").read_text())
@@ -50,24 +52,29 @@ def test_quick_report_has_every_row_and_file(quick):
     assert t["arm_edit_motion_mm"]["arms"] > 10
     assert max(t["edit_error_mm"].values()) < 2.0
     assert t["n_parameters"] == pytest.approx(2.1e6, rel=0.05)
+    # the quick population is not the shipped model's (seed 0): none of its test subjects
+    # was trained on, and every model's fit columns use the same subjects
+    assert t["n_test_seen_in_training"] == 0
+    assert {r["n_fit"] for r in rows.values()} == {QUICK.n_fits}
+    assert t["edit_direction"] == "injected" and lf["edit_direction"] == "regression"
     for path in res["images"].values():
         assert (out / path).stat().st_size > 10_000
     md = (out / "report.md").read_text()
     assert "| paper (published) |" in md and "/tmp" not in md
     assert "/tmp" not in (out / "report.json").read_text()
     assert doc["commands"][1].startswith("tailorme report --quick")
+    assert "--out=" + out.name in doc["commands"][1]
 
 
 def test_quick_numbers_match_a_direct_computation(quick, template):
     """The report's AE, fit-from-skin and PCA figures recomputed here by hand."""
-    from tailorme.learn.baselines import SurfacePCA
     from tailorme.learn.data import subject_arrays
     from tailorme.population.anny import PopulationConfig, recipe_population
     from tailorme.shape.model import TailorMe
 
     _, doc = quick
     rows = doc["sexes"]["female"]["rows"]
-    recipe = PopulationConfig(sex="female", n=20, seed=0).recipe(template)
+    recipe = PopulationConfig(sex="female", n=QUICK_SUBJECTS, seed=QUICK_SEED).recipe(template)
     pop = recipe_population(template, recipe, ("train", "test"))   # the report's, cached
     xtr, mtr = subject_arrays(pop.split("train"), template)
     xte, mte = subject_arrays(pop.split("test"), template)
@@ -90,10 +97,46 @@ def test_quick_numbers_match_a_direct_computation(quick, template):
     proj = mean + (skins.reshape(len(skins), -1) - mean) @ b.T @ b
     assert rows["surface_pca_k8"]["ae_skin_mae_mm"] == pytest.approx(
         1000.0 * np.abs(proj - skins.reshape(len(skins), -1)).mean(), rel=1e-6)
-    pca = SurfacePCA.fit(skin_tr, wrap_tr, mtr, k=8)
+    # the wrap from the skin: ridge regression (1e-6 n, intercept free) from the standardised
+    # skin coefficients onto a wrap PCA of 8 components, on the first n_fit test subjects
+    n = QUICK.n_fits
+    z_tr = (skin_tr.reshape(len(skin_tr), -1) - mean) @ b.T
+    sd = np.sqrt(np.linalg.svd(skin_tr.reshape(len(skin_tr), -1) - mean,
+                               compute_uv=False)[:8] ** 2 / (len(skin_tr) - 1))
+    wmean = wrap_tr.reshape(len(wrap_tr), -1).mean(0)
+    _, _, wvt = np.linalg.svd(wrap_tr.reshape(len(wrap_tr), -1) - wmean, full_matrices=False)
+    wb = wvt[:8]
+    a = np.c_[z_tr / sd, np.ones(len(z_tr))]
+    reg = 1e-6 * len(z_tr) * np.eye(9)
+    reg[-1, -1] = 0.0
+    w = np.linalg.solve(a.T @ a + reg, a.T @ ((wrap_tr.reshape(len(wrap_tr), -1) - wmean) @ wb.T))
+    z_te = (skins[:n].reshape(n, -1) - mean) @ b.T
+    wr = wmean + np.c_[z_te / sd, np.ones(n)] @ w @ wb
     assert rows["surface_pca_k8"]["fit_wrap_mae_mm"] == pytest.approx(
-        1000.0 * np.abs(pca.wrap_from_skin(skins) - wraps).mean(), rel=1e-6)
-    assert QUICK.n_edits == rows["tailorme"]["n_edits"]
+        1000.0 * np.abs(wr - wraps[:n].reshape(n, -1)).mean(), rel=1e-6)
+
+    # the PCA's arm edit: the measurements -> coefficients map times -38 mm, on the legs
+    from tailorme.shape.edit import leg_skin_vertices
+
+    fm = np.linalg.lstsq(np.c_[mtr, np.ones(len(mtr))], z_tr, rcond=None)[0]
+    change = (-0.038 * fm[1] @ b).reshape(-1, 3)               # arm_length: column 1
+    legs = leg_skin_vertices(template)
+    assert rows["surface_pca_k8"]["arm_edit_motion_mm"]["legs"] == pytest.approx(
+        1000.0 * np.linalg.norm(change[legs], axis=1).mean(), rel=1e-6)
+    # ... and its waist edit error, measured by hand on the smoothed edited skins
+    from tailorme.core.measure import measure_batch
+    from tailorme.shape.post import smooth_skin
+
+    ne = QUICK.n_edits
+    dwaist = (-0.05 * fm[4] @ b).reshape(-1, 3)                # waist: column 4
+
+    def waist(s_):
+        s_ = np.stack([smooth_skin(x, template) for x in s_])
+        return measure_batch(skins=s_, template=template)["waist"]
+
+    got = waist(skins[:ne] + dwaist) - waist(skins[:ne])
+    assert rows["surface_pca_k8"]["edit_error_mm"]["waist"] == pytest.approx(
+        1000.0 * np.abs(got + 0.05).mean(), rel=1e-4, abs=1e-3)
 
 
 def test_page_in_chromium_matches_the_json(quick):
@@ -137,7 +180,7 @@ def test_ablation_switches(template):
     from tailorme.learn.checkpoint import Checkpoint
     from tailorme.learn.network import ModelConfig, TailorMeNet
     from tailorme.learn.train import TrainConfig
-    from tailorme.shape.edit import EditConfig, Editor
+    from tailorme.shape.edit import EditConfig, EditRequest, Editor
     from tailorme.shape.model import TailorMe
 
     h = H.hierarchy(template)
@@ -156,8 +199,9 @@ def test_ablation_switches(template):
     with pytest.raises(InvalidInputError, match="beta"):
         TrainConfig(beta=-1.0).resolved()
     model = TailorMe(template, Checkpoint(nets[False].eval()))
+    ed = Editor(model)     # a pipeline builds one: fitting and sampling need no edit
     with pytest.raises(InvalidInputError, match="conditional"):
-        Editor(model)
+        ed(np.zeros(103), EditRequest(changes={"waist": -0.01}))
     d = Editor(model, EditConfig(direction="conditional")).directions()
     assert d.shape == (7, 103)
 
@@ -171,6 +215,8 @@ def test_ablation_switches(template):
     (("--out", "{tmp}/r", "--population", "female={tmp}"), ["population.json"]),
     (("--out", "{tmp}/file"), ["not a folder"]),
     (("--out", "{tmp}/r", "--no-shipped"), ["--no-shipped needs --model"]),
+    (("--out", "{tmp}/r", "--model", "female:x={tmp}/f"), ["checkpoint"]),
+    (("--out", "{tmp}/r", "--model", "female:linear_factor={tmp}/f"), ["taken"]),
     (("--out", "{tmp}/r", "--quikc"), ["--quikc"]),
 ])
 def test_bad_arguments_are_one_line(tmp_path, args, words):

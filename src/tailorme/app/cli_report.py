@@ -15,6 +15,21 @@ from ..errors import InvalidInputError
 from .options import Progress
 
 ROW_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]{0,39}$")
+#: Row names the report's own rows take (the baselines).
+RESERVED = re.compile(r"^(surface_pca_k\d+|linear_factor|paper.*)$")
+
+
+def _check_checkpoint(text: str, path: Path, sex: str) -> None:
+    """A model checkpoint of ``sex`` (its header only: format and sex)."""
+    from ..learn.checkpoint import MODEL_FORMAT, read_meta
+
+    meta = read_meta(path)          # CheckpointError (one line) when it is not one
+    if meta.get("format") != MODEL_FORMAT:
+        raise InvalidInputError(f"--model {text!r}: {path.name} is not a model checkpoint "
+                                f"(format {meta.get('format')!r}; a training state? use "
+                                "best.safetensors)")
+    if meta.get("sex") != sex:
+        raise InvalidInputError(f"--model {text!r}: {path.name} is a {meta.get('sex')} model")
 
 
 def _spec(text: str, flag: str, with_name: bool) -> tuple:
@@ -66,8 +81,9 @@ def report_cmd(
             raise InvalidInputError(f"--model {text!r}: {s} is not among --sex {', '.join(sexes)}")
         if not path.is_file():
             raise InvalidInputError(f"--model {text!r}: no such checkpoint file {path}")
-        if name in models[s]:
-            raise InvalidInputError(f"--model {text!r}: row {name!r} given twice")
+        if name in models[s] or RESERVED.match(name):
+            raise InvalidInputError(f"--model {text!r}: row name {name!r} is taken")
+        _check_checkpoint(text, path, s)
         models[s][name] = path
     folders = {}
     for text in population or []:
@@ -85,12 +101,21 @@ def report_cmd(
     if any(s not in folders for s, m in models.items() if "tailorme" not in m) and not quick:
         raise InvalidInputError("without the shipped model's row, give --population SEX=FOLDER "
                                 "(or --quick)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InvalidInputError(f"--out {out}: cannot create the folder "
+                                f"({exc.strerror or exc})") from None
     template = load_template()
     pops = {}
     for s, path in folders.items():
         pops[s], rep = load_folder(path, template, sex=s)
         for name, why in rep.rejected.items():
             typer.echo(f"skipped {name}: {why}", err=True)
+        n_tr, n_te = len(pops[s].split("train")), len(pops[s].split("test"))
+        if n_tr < 3 or n_te < 2:
+            raise InvalidInputError(f"--population {s}={path}: {n_tr} train and {n_te} test "
+                                    "subjects; the report needs at least 3 and 2")
     with Progress() as progress:
         paths = build_report(out, models, pops, quick=quick, template=template,
                              command=["tailorme", *sys.argv[1:]], progress=progress.stage)

@@ -108,6 +108,13 @@ class SurfacePCA:
         z = self.skin.encode(skins) / self.skin.sd
         return self.wrap.decode(_apply(self.to_wrap, z), (-1, 3))
 
+    def decode_layers(self, z) -> tuple[np.ndarray, np.ndarray]:
+        """(wraps (n, 13391, 3), skins (n, 23752, 3)) of (n, k) skin coefficients: the skin and
+        the wrap the regression gives it (the model's whole output)."""
+        z = np.asarray(z, np.float64)
+        return (self.wrap.decode(_apply(self.to_wrap, z / self.skin.sd), (-1, 3)),
+                self.skin.decode(z, (-1, 3)))
+
     def skin_change(self, index: int, delta: float) -> np.ndarray:
         """(23752, 3) change of every skin made from measurements when measurement ``index``
         changes by ``delta`` metres and the others are held (the map is linear: the same for

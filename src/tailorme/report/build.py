@@ -6,17 +6,19 @@
 from __future__ import annotations
 
 import platform
-import subprocess
+import re
 import time
 from dataclasses import asdict
 from pathlib import Path
 
+from ..learn.checkpoint import git_commit
 from .experiments import EDITS, QUICK, ReportConfig, run_sex
 from .figures import decoupling_plot, edit_examples, map_grid
 from .page import FORMAT, write_report
 
-#: Subjects of the population ``--quick`` draws per sex (recipe open-v1, seed 0).
-QUICK_SUBJECTS = 20
+#: Subjects of the population ``--quick`` draws per sex (recipe open-v1) and its seed: not the
+#: shipped models' seed 0, whose subjects they trained on.
+QUICK_SUBJECTS, QUICK_SEED = 20, 1
 
 
 def versions() -> dict:
@@ -29,30 +31,37 @@ def versions() -> dict:
             out[pkg] = version(pkg)
         except PackageNotFoundError:
             out[pkg] = None
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                             text=True, timeout=10, cwd=Path(__file__).resolve().parent)
-        out["commit"] = rev.stdout.strip() or None if rev.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        out["commit"] = None
+    out["commit"] = git_commit()
     return out
 
 
+def _bare(part: str) -> str:
+    """A path that says where it lives on this machine (absolute, home, or climbing out of
+    the working folder) by its last part; anything else as it is."""
+    if part.startswith(("/", "~")) or ".." in Path(part).parts:
+        return Path(part).name or part
+    return part
+
+
 def sanitise(argv) -> str:
-    """A command line without the machine's paths (absolute paths by their last part)."""
+    """A command line without the machine's paths: each token, and each piece of it after an
+    ``=`` or a ``:`` (``--out=DIR``, ``--model SEX:NAME=PATH``), through :func:`_bare`."""
     argv = argv.split() if isinstance(argv, str) else argv
-    return " ".join(Path(a).name if a.startswith("/") else a for a in map(str, argv))
+    out = []
+    for tok in map(str, argv):
+        out.append(re.sub(r"[^=:]+", lambda m: _bare(m.group(0)), tok))
+    return " ".join(out)
 
 
 def default_population(sex: str, template, quick: bool, model):
-    """``--quick``: :data:`QUICK_SUBJECTS` open-v1 bodies (seed 0); otherwise the train and test
+    """``--quick``: :data:`QUICK_SUBJECTS` open-v1 bodies (:data:`QUICK_SEED`); otherwise the train and test
     splits of the population the model was trained on, rebuilt from its recipe (cached)."""
     from ..learn.evaluate import training_population
     from ..population.anny import PopulationConfig, recipe_population
     from ..shape.model import TailorMe
 
     if quick:
-        cfg = PopulationConfig(sex=sex, n=QUICK_SUBJECTS, seed=0)
+        cfg = PopulationConfig(sex=sex, n=QUICK_SUBJECTS, seed=QUICK_SEED)
         return recipe_population(template, cfg.recipe(template), ("train", "test"))
     m = model if isinstance(model, TailorMe) else TailorMe.load(model, template)
     return training_population(m.checkpoint, template, ("train", "test"))
@@ -90,9 +99,15 @@ def build_report(out, models: dict, populations: dict | None = None, quick: bool
         for m in maps.values():
             m.pop("examples", None)
         imgs = {
-            "Skin error per vertex, mean over the test subjects (autoencoder; Fig. 7 style)":
+            "Skin error per vertex of the fit from the skin alone, mean over the fit subjects "
+            "(the paper's Fig. 7)":
                 map_grid(img_dir / f"{sex}-error.png", template,
                          {n: m["error"] for n, m in maps.items()}, "error [mm]"),
+            "Skin error per vertex of the autoencoder (true layers encoded), mean over the test "
+            "subjects":
+                map_grid(img_dir / f"{sex}-ae-error.png", template,
+                         {n: m["ae_error"] for n, m in maps.items()}, "error [mm]",
+                         views=("front",)),
             "Skin motion of the arms -38 mm edit, first test subject (Fig. 10 style)":
                 map_grid(img_dir / f"{sex}-arm-edit.png", template, {
                     **{n: m["arm_edit"] for n, m in maps.items()},

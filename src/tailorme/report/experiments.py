@@ -8,19 +8,25 @@ skeleton / soft-tissue parts to swap):
 * ``ae_wrap_mae_mm``, ``ae_skin_mae_mm``, ``ae_mae_mm``: the test subjects autoencoded
   (network: encoded with their true wraps and measurements; PCA: the skin projected; factor
   model: both layers encoded), Eq. 6, mm; ``ae_max_skin_vertex_error_mm``: the largest
-  per-vertex Euclidean skin error averaged over the subjects (paper Fig. 7);
+  per-vertex Euclidean skin error averaged over the subjects;
 * ``fit_skin_mae_mm``, ``fit_wrap_mae_mm``, ``fit_max_skin_vertex_error_mm``: the skeleton
-  inferred from the skin alone (network: :class:`~tailorme.shape.fit.Fitter`'s fast fit,
-  the paper's decoder back-propagation; linear models: their least-squares code);
+  inferred from the skin alone, on the same ``n_fit`` test subjects for every model
+  (network: :class:`~tailorme.shape.fit.Fitter`'s fast fit, the paper's decoder
+  back-propagation; linear models: their least-squares code); the per-vertex error of these
+  fits is the paper's Fig. 7 (its largest value 13.9 mm female, 11.5 mm male);
 * ``swap_wrap_mae_mm``, ``swap_skin_mae_mm`` with ``recon_*`` of the same Cartesian-product
   samples (:func:`tailorme.learn.evaluate.latent_swap`); ``tissue_ratio_median`` /
   ``_worst``: wrap / skin displacement per soft-tissue latent moved alone;
 * ``edit_error_mm``: per edit of :data:`EDITS` (delta manipulation of the subject's own skin,
   region weights on), |achieved - requested| with the achieved change measured by
-  :func:`measured_change` for every model alike; ``arm_edit_motion_mm``: mean skin motion of
-  the legs and arms in the arms -38 mm edit (paper Fig. 10; the network also without its
-  region weights, ``arm_edit_motion_global_mm``);
-* ``n_parameters``, ``decode_ms`` (one body, median).
+  :func:`measured_change` for every model alike (``edit_direction`` says how the model
+  moves: along its injected entries, the population regression of its code, or a linear
+  map); ``arm_edit_motion_mm``: mean skin motion of the legs and arms in the arms -38 mm
+  edit (paper Fig. 10; the network also without its region weights,
+  ``arm_edit_motion_global_mm``);
+* ``n_parameters``, ``decode_ms`` (both layers of one body, median);
+* networks: ``n_test_seen_in_training``, the test subjects the checkpoint's own record says
+  it trained or validated on (0 for a fair row).
 
 Arrays: skins (n, 23752, 3), wraps (n, 13391, 3), samples (n, 37143, 3), metres.
 """
@@ -33,10 +39,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
-from ..core.measure import MEASUREMENTS, measure_batch
+from ..core.measure import MEASUREMENTS
 from ..core.template import N_WRAP
-from ..learn.baselines import (LinearFactorModel, SurfacePCA, evaluate_factor_model, mae_mm,
-                               max_vertex_error_mm, region_motion_mm)
+from ..learn.baselines import (LinearFactorModel, SurfacePCA, evaluate_factor_model,
+                               evaluate_surface_pca, mae_mm, max_vertex_error_mm,
+                               region_motion_mm)
 
 #: The edits measured on every model: (measurement, change in metres). The paper's Fig. 9
 #: (waist 5 cm smaller) and Fig. 10 (arms 38 mm shorter).
@@ -56,7 +63,7 @@ PAPER = {
 class ReportConfig:
     """How much of each experiment to run."""
 
-    n_fits: int = 10          # test skins fitted from the skin alone (network)
+    n_fits: int | None = None  # test skins fitted from the skin alone (None: all)
     n_edits: int = 5          # test subjects edited per edit
     n_quads: int = 16         # test quadruplets of the latent swap
     pca_k: tuple[int, ...] = (8, 24, 96)
@@ -68,7 +75,7 @@ class ReportConfig:
 
 
 #: ``tailorme report --quick``: a small version for CI.
-QUICK = ReportConfig(n_fits=2, n_edits=2, n_quads=2, pca_k=(4, 8), factor_pairs=24,
+QUICK = ReportConfig(n_fits=3, n_edits=2, n_quads=2, pca_k=(4, 8), factor_pairs=24,
                      latent_pairs=32, tissue_latents=6, timing_repeats=3)
 
 
@@ -84,6 +91,7 @@ class Split:
     m_train: np.ndarray
     x_test: np.ndarray
     m_test: np.ndarray
+    test_ids: tuple
     xs: np.ndarray
     ms: np.ndarray
     record: dict
@@ -106,8 +114,8 @@ class Split:
         record = {"recipe": population.meta.get("recipe"), "n_train": len(tr),
                   "n_test": len(te), "hash_train": population_hash(tr, template),
                   "hash_test": population_hash(te, template)}
-        return cls(population.sex, template, xtr, mtr, xte, mte, xs, ms.astype(np.float64),
-                   record, population)
+        return cls(population.sex, template, xtr, mtr, xte, mte, tuple(s.id for s in te), xs,
+                   ms.astype(np.float64), record, population)
 
     @property
     def skins(self) -> np.ndarray:
@@ -127,15 +135,38 @@ def regions(template) -> dict:
 
 def measured_change(before: tuple, after: tuple, name: str, template) -> np.ndarray:
     """(n,) change of measurement ``name`` (m) from ``before`` to ``after`` = (wraps (n, 13391,
-    3), skins (n, 23752, 3)), the girths taken after the post-processing's smoothing (as the
-    editor and the export see them): one measurement code for every model."""
-    from ..shape.post import smooth_skin
+    3), skins (n, 23752, 3)), measured as the editor measures its outputs
+    (:func:`tailorme.shape.edit.measure_output`: girths after the post-processing's
+    smoothing): one measurement code for every model."""
+    from ..shape.edit import measure_output
 
-    def take(wraps, skins):
-        skins = np.stack([smooth_skin(s, template) for s in skins])
-        return measure_batch(wraps, skins, template)[name]
+    return (np.asarray(measure_output(*after, template)[name])
+            - np.asarray(measure_output(*before, template)[name]))
 
-    return np.asarray(take(*after)) - np.asarray(take(*before))
+
+def n_fit(cfg: ReportConfig, split: "Split") -> int:
+    """Test subjects every model's fit-from-skin columns use."""
+    return len(split.skins) if cfg.n_fits is None else min(cfg.n_fits, len(split.skins))
+
+
+def seen_in_training(checkpoint, split: "Split") -> int:
+    """Test subjects of ``split`` that ``checkpoint`` trained or validated on, by its own
+    record (``provenance.population``): the same id under the same recipe (sex, seed,
+    sampling), or the same seven measurements within 1 mm under any recipe."""
+    rec = checkpoint.provenance.get("population", {}) or {}
+    meas = rec.get("measurements", {})
+    known = {sid: np.asarray(v) for name in ("train", "val") for sid, v in
+             meas.get(name, {}).items()}
+    if not known:
+        return 0
+    mine, theirs = split.record.get("recipe") or {}, rec.get("recipe") or {}
+    same = bool(mine) and all(mine.get(k) == theirs.get(k) for k in ("sex", "seed", "sampling"))
+    rows = np.stack(list(known.values()))
+    n = 0
+    for sid, m in zip(split.test_ids, split.m_test):
+        if (same and sid in known) or np.abs(rows - m).max(1).min() < 1e-3:
+            n += 1
+    return n
 
 
 def _timed_ms(fn, repeats: int) -> float:
@@ -185,7 +216,8 @@ def _disp_mm(change: np.ndarray) -> np.ndarray:
 
 def network_row(model, split: Split, cfg: ReportConfig) -> tuple[dict, dict]:
     """The row of a :class:`~tailorme.shape.model.TailorMe` model and its maps ((23752,) mm:
-    ``error`` the per-vertex mean autoencoder skin error, ``arm_edit`` / ``arm_edit_global``
+    ``error`` the per-vertex mean skin error of the fits (Fig. 7), ``ae_error`` of the
+    autoencoder, ``arm_edit`` / ``arm_edit_global``
     the first test subject's skin motion in the arm edit; ``examples``: that subject's
     (wrap, skin) as encoded and after each edit of :data:`EDITS`)."""
     from ..learn.evaluate import latent_swap, reconstruction_errors, tissue_latent_response
@@ -201,18 +233,22 @@ def network_row(model, split: Split, cfg: ReportConfig) -> tuple[dict, dict]:
            "ae_mae_mm": float(err["mae"].mean()),
            "ae_max_skin_vertex_error_mm": float(vert[N_WRAP:].max())}
 
-    n_fit = min(cfg.n_fits, len(split.skins))
+    nf = n_fit(cfg, split)
     fitter = Fitter(model)
     t0 = time.perf_counter()
-    fit = fitter(split.skins[:n_fit])       # one batch
-    row["fit_s_per_skin"] = (time.perf_counter() - t0) / n_fit
-    # a fit stands where its translation puts it: compare both layers there
-    fw = np.stack([lay.wrap + tr for lay, tr in zip(fit.layers, fit.translation)])
-    fs = np.stack([lay.skin + tr for lay, tr in zip(fit.layers, fit.translation)])
-    row.update(fit_skin_mae_mm=mae_mm(fs, split.skins[:n_fit]),
-               fit_wrap_mae_mm=mae_mm(fw, split.wraps[:n_fit]),
-               fit_max_skin_vertex_error_mm=max_vertex_error_mm(fs, split.skins[:n_fit]),
-               n_fit=n_fit)
+    fw, fs = [], []
+    for s in range(0, nf, 8):        # batches of 8 bound the activations' memory
+        fit = fitter(split.skins[s:min(nf, s + 8)])
+        # a fit stands where its translation puts it: compare both layers there
+        fw += [lay.wrap + tr for lay, tr in zip(fit.layers, fit.translation)]
+        fs += [lay.skin + tr for lay, tr in zip(fit.layers, fit.translation)]
+    row["fit_s_per_skin"] = (time.perf_counter() - t0) / nf
+    fw, fs = np.stack(fw), np.stack(fs)
+    fit_map = _disp_mm(fs - split.skins[:nf]).mean(0)
+    row.update(fit_skin_mae_mm=mae_mm(fs, split.skins[:nf]),
+               fit_wrap_mae_mm=mae_mm(fw, split.wraps[:nf]),
+               fit_max_skin_vertex_error_mm=max_vertex_error_mm(fs, split.skins[:nf]),
+               n_fit=nf, n_test_seen_in_training=seen_in_training(model.checkpoint, split))
 
     sw = latent_swap(model.net, torch.from_numpy(split.xs),
                      torch.from_numpy(split.ms.astype(np.float32)))
@@ -257,7 +293,7 @@ def network_row(model, split: Split, cfg: ReportConfig) -> tuple[dict, dict]:
                            "sha256": model.checkpoint.meta.get("sha256")},
                inject_measurements=bool(inject),
                trained_by=model.checkpoint.provenance.get("command"))
-    return row, {"error": vert[N_WRAP:], **maps}
+    return row, {"error": fit_map, "ae_error": vert[N_WRAP:], **maps}
 
 
 # --------------------------------------------------------------------------------------------
@@ -266,36 +302,38 @@ def network_row(model, split: Split, cfg: ReportConfig) -> tuple[dict, dict]:
 
 def surface_pca_row(split: Split, k: int, cfg: ReportConfig) -> tuple[dict, dict]:
     """The row of a surface PCA with ``k`` components (BodyVisualizer skin, OSSO-like wrap)
-    and its maps (as :func:`network_row`'s)."""
+    and its maps (as :func:`network_row`'s). Its fit from the skin is the projection (the
+    least-squares code); autoencoder and fit are the same for it."""
     t = split.template
     t0 = time.perf_counter()
     pca = SurfacePCA.fit(split.x_train[:, N_WRAP:], split.x_train[:, :N_WRAP], split.m_train,
                          k=k)
     train_s = time.perf_counter() - t0
-    skins, wraps = split.skins, split.wraps
-    rec = pca.reconstruct(skins)
-    wr = pca.wrap_from_skin(skins)
-    ae = {"ae_skin_mae_mm": mae_mm(rec, skins), "ae_wrap_mae_mm": None, "ae_mae_mm": None,
-          "ae_max_skin_vertex_error_mm": max_vertex_error_mm(rec, skins)}
-    n = min(cfg.n_edits, len(skins))
-    before = (pca.wrap_from_skin(skins[:n]), skins[:n])
-    after, arm = {}, {}
+    nf = n_fit(cfg, split)
+    skins, wraps = split.skins[:nf], split.wraps[:nf]
+    ev = evaluate_surface_pca(pca, skins, wraps, split.m_test[:nf],
+                              (MEASUREMENTS.index(ARM_EDIT[0]), ARM_EDIT[1], regions(t)))
+    ae = evaluate_surface_pca(pca, split.skins, split.wraps, split.m_test)  # every subject
+    n = min(cfg.n_edits, len(split.skins))
+    before = (pca.wrap_from_skin(split.skins[:n]), split.skins[:n])
+    after = {}
     for name, delta in EDITS:
-        change = pca.skin_change(MEASUREMENTS.index(name), delta)
-        s1 = skins[:n] + change[None]
+        s1 = split.skins[:n] + pca.skin_change(MEASUREMENTS.index(name), delta)[None]
         after[name] = (pca.wrap_from_skin(s1), s1)
-        if (name, delta) == ARM_EDIT:
-            arm = region_motion_mm(change, regions(t))
     z = pca.skin.encode(skins[:1])
-    row = {**ae, "fit_skin_mae_mm": ae["ae_skin_mae_mm"], "fit_wrap_mae_mm": mae_mm(wr, wraps),
-           "fit_max_skin_vertex_error_mm": ae["ae_max_skin_vertex_error_mm"],
-           "skin_from_measurements_mae_mm": mae_mm(pca.skin_from_measurements(split.m_test),
-                                                   skins),
+    row = {"ae_skin_mae_mm": ae["skin_mae_mm"], "ae_wrap_mae_mm": None, "ae_mae_mm": None,
+           "ae_max_skin_vertex_error_mm": ae["max_skin_vertex_error_mm"],
+           "fit_skin_mae_mm": ev["skin_mae_mm"], "fit_wrap_mae_mm": ev["fit_wrap_mae_mm"],
+           "fit_max_skin_vertex_error_mm": ev["max_skin_vertex_error_mm"], "n_fit": nf,
+           "skin_from_measurements_mae_mm": ae["skin_from_measurements_mae_mm"],
            "swap_wrap_mae_mm": None, "swap_skin_mae_mm": None, "tissue_ratio_median": None,
-           "tissue_ratio_worst": None, **_edit_summary(before, after, t, arm),
-           "n_edits": n, "n_parameters": pca.n_parameters, "k": pca.skin.k, "train_s": train_s,
-           "decode_ms": _timed_ms(lambda: pca.skin.decode(z, (-1, 3)), cfg.timing_repeats)}
-    return row, {"error": _disp_mm(rec - skins).mean(0),
+           "tissue_ratio_worst": None,
+           **_edit_summary(before, after, t, ev["edit_motion_mm"]),
+           "edit_direction": "linear map", "n_edits": n, "n_parameters": pca.n_parameters,
+           "k": pca.skin.k, "train_s": train_s,
+           "decode_ms": _timed_ms(lambda: pca.decode_layers(z), cfg.timing_repeats)}
+    return row, {"error": _disp_mm(pca.reconstruct(skins) - skins).mean(0),
+                 "ae_error": _disp_mm(pca.reconstruct(split.skins) - split.skins).mean(0),
                  "arm_edit": _disp_mm(pca.skin_change(MEASUREMENTS.index(ARM_EDIT[0]),
                                                       ARM_EDIT[1]))}
 
@@ -323,7 +361,8 @@ def factor_row(split: Split, cfg: ReportConfig) -> tuple[dict, dict]:
 
     zs, zt = lf.encode(wraps, skins)
     rw, rs = lf.decode(zs, zt)
-    fw, fs = lf.decode(*lf.from_skin(skins))
+    nf = n_fit(cfg, split)
+    fw, fs = lf.decode(*lf.from_skin(skins[:nf]))
     quads = evaluate_factor_model(lf, split.xs[:, :N_WRAP], split.xs[:, N_WRAP:])
     # each tissue coefficient alone +-2 SD: wrap / skin displacement
     sd = lf.tissue_pca.sd
@@ -357,18 +396,19 @@ def factor_row(split: Split, cfg: ReportConfig) -> tuple[dict, dict]:
     row = {"ae_wrap_mae_mm": mae_mm(rw, wraps), "ae_skin_mae_mm": mae_mm(rs, skins),
            "ae_mae_mm": mae_mm(np.concatenate([rw, rs], 1), split.x_test),
            "ae_max_skin_vertex_error_mm": max_vertex_error_mm(rs, skins),
-           "fit_skin_mae_mm": mae_mm(fs, skins), "fit_wrap_mae_mm": mae_mm(fw, wraps),
-           "fit_max_skin_vertex_error_mm": max_vertex_error_mm(fs, skins),
+           "fit_skin_mae_mm": mae_mm(fs, skins[:nf]), "fit_wrap_mae_mm": mae_mm(fw, wraps[:nf]),
+           "fit_max_skin_vertex_error_mm": max_vertex_error_mm(fs, skins[:nf]), "n_fit": nf,
            **{k: quads[k] for k in ("swap_wrap_mae_mm", "swap_skin_mae_mm",
                                     "recon_wrap_mae_mm", "recon_skin_mae_mm", "n_swaps")},
            "tissue_ratio_median": float(np.median(ratios)),
            "tissue_ratio_worst": float(np.max(ratios)), "tissue_ratio_per_latent": ratios,
-           **_edit_summary(before, after, t, arm), "n_edits": n,
-           "n_parameters": lf.n_parameters, "train_s": train_s,
+           **_edit_summary(before, after, t, arm), "edit_direction": "regression",
+           "n_edits": n, "n_parameters": lf.n_parameters, "train_s": train_s,
            "n_train_samples": len(xs_tr),
            "decode_ms": _timed_ms(lambda: lf.decode(c1[:, :k_s], c1[:, k_s:]),
                                   cfg.timing_repeats)}
-    return row, {"error": _disp_mm(rs - skins).mean(0), "arm_edit": arm_map}
+    return row, {"error": _disp_mm(fs - skins[:nf]).mean(0),
+                 "ae_error": _disp_mm(rs - skins).mean(0), "arm_edit": arm_map}
 
 
 # --------------------------------------------------------------------------------------------

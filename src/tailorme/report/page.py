@@ -1,9 +1,10 @@
 """The report's files: ``report.json`` (every number), ``report.md`` (the same tables) and a
 self-contained ``report.html`` (images embedded), plus the PNGs under ``images/``.
 
-The tables are one definition (:data:`TABLES`) rendered twice; every HTML cell carries
-``data-sex``, ``data-row`` and ``data-key`` so a test can check the page against the JSON
-(:func:`cell_text` is the one formatting of a value).
+The tables are one definition (:data:`TABLES`) rendered twice: one row per metric, one column
+per model and the paper's published figures in their own column. Every HTML value cell
+carries ``data-sex``, ``data-row`` (the model) and ``data-key`` (the metric) so a test can
+check the page against the JSON (:func:`cell_text` is the one formatting of a value).
 """
 
 from __future__ import annotations
@@ -25,17 +26,24 @@ TABLES = (
      "surface PCA: the skin projected). Fit: the skeleton inferred from the skin alone (network: "
      "decoder back-propagation, the fast fit; linear models: their least-squares code). MAE as "
      "the paper's Eq. 6; max vertex: the largest per-vertex Euclidean error averaged over the "
-     "subjects (Fig. 7). mm.",
-     (("ae_wrap_mae_mm", "AE wrap", 2), ("ae_skin_mae_mm", "AE skin", 2),
-      ("ae_mae_mm", "AE both", 2), ("ae_max_skin_vertex_error_mm", "AE max vertex", 1),
-      ("fit_skin_mae_mm", "fit skin", 2), ("fit_wrap_mae_mm", "fit wrap", 2),
-      ("fit_max_skin_vertex_error_mm", "fit max vertex", 1))),
+     "subjects (for the fit: the paper's Fig. 7). Every model's fit uses the same test "
+     "subjects; seen in training: test subjects the network's own record says it trained or "
+     "validated on (0 for a fair comparison). mm.",
+     (("ae_wrap_mae_mm", "AE wrap MAE", 2), ("ae_skin_mae_mm", "AE skin MAE", 2),
+      ("ae_mae_mm", "AE MAE, both layers", 2),
+      ("ae_max_skin_vertex_error_mm", "AE max vertex error", 1),
+      ("fit_skin_mae_mm", "fit skin MAE", 2), ("fit_wrap_mae_mm", "fit wrap MAE", 2),
+      ("fit_max_skin_vertex_error_mm", "fit max vertex error", 1),
+      ("n_fit", "fit subjects", 0),
+      ("n_test_seen_in_training", "test subjects seen in training", 0))),
     ("Decoupling against the Cartesian ground truth",
      "Latent swap: each product sample X_kn decoded from the skeleton part of X_km's code and "
      "the soft-tissue part of X_ln's, against the true X_kn; recon: the same samples "
      "reconstructed. Tissue ratio: wrap / skin displacement when one soft-tissue latent moves "
      "by 2 SD (0: it leaves the skeleton alone), median and worst over the latents. mm; n/a: "
-     "the model has no skeleton / soft-tissue parts.",
+     "the model has no skeleton / soft-tissue parts. The linear factor model's wrap depends on "
+     "its skeleton code only: its tissue ratio is 0 and its swap wrap error equals its "
+     "reconstruction's by construction, not by measurement.",
      (("swap_wrap_mae_mm", "swap wrap", 2), ("swap_skin_mae_mm", "swap skin", 2),
       ("recon_wrap_mae_mm", "recon wrap", 2), ("recon_skin_mae_mm", "recon skin", 2),
       ("tissue_ratio_median", "tissue ratio median", 2),
@@ -44,12 +52,17 @@ TABLES = (
      "Edit error: |achieved - requested| of the waist -50 mm and the arms -38 mm edits on test "
      "subjects (delta manipulation of their own skin, measured alike for every model). Motion: "
      "mean skin displacement of the legs and of the arms in the arm edit (paper Fig. 10; global: "
-     "the network without its region weights). Decode: one body, median ms.",
+     "the network without its region weights). The network edits along its injected "
+     "measurement entries, the ablation without injection along the population regression of "
+     "its code, the linear models along their linear maps. Decode: both layers of one body, "
+     "median ms. For scale: the "
+     "multilinear model (MLM) the paper compares with needs 292 M parameters for 103 inputs.",
      (("edit_error_mm.waist", "waist edit error", 2),
       ("edit_error_mm.arm_length", "arm edit error", 2),
       ("arm_edit_motion_mm.legs", "arm edit: legs", 2),
       ("arm_edit_motion_mm.arms", "arm edit: arms", 2),
-      ("arm_edit_motion_global_mm.legs", "legs, global", 2),
+      ("arm_edit_motion_global_mm.legs", "arm edit: legs, no region weights", 2),
+      ("edit_direction", "edit moves along", None),
       ("n_parameters", "parameters", 0), ("decode_ms", "decode ms", 2))),
 )
 PAPER_ROW = "paper (published)"
@@ -65,10 +78,12 @@ def value(row: dict, key: str):
     return v
 
 
-def cell_text(v, digits: int) -> str:
-    """The one formatting of a table value (``n/a`` for None)."""
+def cell_text(v, digits: int | None) -> str:
+    """The one formatting of a table value (``n/a`` for None, text as it is)."""
     if v is None:
         return "n/a"
+    if isinstance(v, str) or digits is None:
+        return str(v)
     if digits == 0:
         return f"{float(v):,.0f}"
     return f"{float(v):.{digits}f}"
@@ -82,21 +97,21 @@ def _rows_with_paper(sex_res: dict) -> dict:
 
 
 def _md_table(rows: dict, cols) -> str:
-    head = "| model | " + " | ".join(h for _, h, _ in cols) + " |"
-    sep = "| --- |" + " ---: |" * len(cols)
-    body = ["| " + name + " | " + " | ".join(cell_text(value(r, k), d) for k, _, d in cols)
-            + " |" for name, r in rows.items()]
+    head = "| metric | " + " | ".join(rows) + " |"
+    sep = "| --- |" + " ---: |" * len(rows)
+    body = ["| " + label + " | " + " | ".join(cell_text(value(r, k), d) for r in rows.values())
+            + " |" for k, label, d in cols]
     return "\n".join([head, sep, *body])
 
 
 def _html_table(sex: str, rows: dict, cols) -> str:
     e = html.escape
-    head = "<tr><th>model</th>" + "".join(f"<th>{e(h)}</th>" for _, h, _ in cols) + "</tr>"
+    head = "<tr><th>metric</th>" + "".join(f"<th>{e(n)}</th>" for n in rows) + "</tr>"
     body = []
-    for name, r in rows.items():
+    for k, label, d in cols:
         cells = "".join(f'<td data-sex="{e(sex)}" data-row="{e(name)}" data-key="{e(k)}">'
-                        f"{e(cell_text(value(r, k), d))}</td>" for k, _, d in cols)
-        body.append(f'<tr><th scope="row">{e(name)}</th>{cells}</tr>')
+                        f"{e(cell_text(value(r, k), d))}</td>" for name, r in rows.items())
+        body.append(f'<tr><th scope="row">{e(label)}</th>{cells}</tr>')
     return f"<table>{head}{''.join(body)}</table>"
 
 
@@ -133,10 +148,11 @@ def write_report(out: str | os.PathLike, doc: dict, images: dict) -> dict:
     body.append(f"<h1>{e(doc['title'])}</h1><p>{e(doc['summary'])}</p>")
     for sex, res in doc["sexes"].items():
         rows = _rows_with_paper(res)
-        split = res["split"]
-        pop = (f"{split['n_train']} train / {split['n_test']} test subjects, population "
-               f"{split['hash_test'][:12]} (recipe {(split.get('recipe') or {}).get('sampling', 'open-v1')}"
-               f", seed {(split.get('recipe') or {}).get('seed')})")
+        split, recipe = res["split"], res["split"].get("recipe")
+        made = (f"generated, recipe {recipe.get('sampling', 'open-v1')}, {recipe.get('n')} "
+                f"subjects, seed {recipe.get('seed')}" if recipe else "a folder of registered pairs")
+        pop = (f"{split['n_train']} train / {split['n_test']} test subjects ({made}); test split "
+               f"hash {split['hash_test'][:12]}, train split hash {split['hash_train'][:12]}")
         md += [f"## {sex}", "", pop, ""]
         body.append(f"<h2>{e(sex)}</h2><p class='note'>{e(pop)}</p>")
         for title, note, cols in TABLES:

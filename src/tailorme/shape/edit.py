@@ -219,9 +219,6 @@ class Editor:
 
     def __init__(self, model, config: EditConfig | None = None):
         self.model, self.config = model, config or EditConfig()
-        if self.config.direction == "injected" and not model.net.config.inject_measurements:
-            raise InvalidInputError("this model does not inject its measurements (an "
-                                    "ablation): edit it with direction 'conditional'")
         self.template = model.template
         self._stitcher = None
 
@@ -254,11 +251,7 @@ class Editor:
         """(K, 7) measurements, model order; with ``smooth`` the girths are taken after the
         post-processing's smoothing step (what is exported: the decoder's small bumps would
         otherwise widen the convex-hull girths)."""
-        if self.config.smooth:
-            from .post import smooth_skin
-
-            skins = np.stack([smooth_skin(s, self.template) for s in skins])
-        m = measure_batch(wraps, skins, self.template)
+        m = measure_output(wraps, skins, self.template, self.config.smooth)
         return self.model.layout.measurement_matrix(m)
 
     # the edit ------------------------------------------------------------------------------
@@ -283,6 +276,10 @@ class Editor:
         the config's) stitches the scan's head back."""
         t0 = time.perf_counter()
         cfg, model, names = self.config, self.model, self.model.measurements
+        if (cfg.direction == "injected" and not model.net.config.inject_measurements
+                and (request.changes or request.targets)):
+            raise InvalidInputError("this model does not inject its measurements (an "
+                                    "ablation): edit it with direction 'conditional'")
         code = np.asarray(code, dtype=np.float64).reshape(-1)
         if code.shape != (model.n_code,) or not np.isfinite(code).all():
             raise InvalidInputError(f"code must hold {model.n_code} finite values")
@@ -420,6 +417,17 @@ class Editor:
             else:
                 mu *= 10.0
         return code + u @ D, it, stopped
+
+
+def measure_output(wraps, skins, template, smooth: bool = True) -> dict:
+    """Measurements (name -> (K,) m) of output layers (wraps (K, 13391, 3), skins (K, 23752,
+    3)); with ``smooth`` the girths are taken after the post-processing's smoothing step (what
+    is exported: the decoder's small bumps would otherwise widen the convex-hull girths)."""
+    if smooth:
+        from .post import smooth_skin
+
+        skins = np.stack([smooth_skin(s, template) for s in skins])
+    return measure_batch(wraps, skins, template)
 
 
 def leg_skin_vertices(template, fraction: float = 0.45) -> np.ndarray:
