@@ -205,12 +205,32 @@ def training_population(checkpoint, template, splits=("test",), progress=None):
     return recipe_population(template, recipe, splits, progress)
 
 
+def training_match(checkpoint, subs, measurements, template, split: str) -> dict:
+    """Whether the subjects ``subs`` of ``split`` (with their (n, 7) ``measurements``, m) are
+    the ones ``checkpoint`` recorded at training: ``hash`` of theirs, ``hash_matches`` (the
+    same bits; None when nothing is recorded), and the largest difference of a subject's
+    measurement from the recorded one (``max_measurement_diff_mm`` over the
+    ``subjects_compared``). A generated population rebuilds exactly only with the template
+    <-> Anny correspondence it was made with (:mod:`tailorme.population.correspondence`)."""
+    from .data import population_hash
+
+    trained = checkpoint.provenance.get("population", {}) or {}
+    pop_hash = population_hash(subs, template)
+    expect = trained.get("hashes", {}).get(split)
+    known = trained.get("measurements", {}).get(split, {})
+    pairs = [(row, known[s.id]) for s, row in zip(subs, measurements) if s.id in known]
+    diff = (1000.0 * max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in pairs)
+            if pairs else None)
+    return {"hash": pop_hash, "hash_matches": None if expect is None else expect == pop_hash,
+            "subjects_compared": len(pairs), "max_measurement_diff_mm": diff}
+
+
 def evaluate(checkpoint, population, split: str = "test", json_path=None, png_path=None,
              template=None, n_quads: int = 16, seed: int = 0) -> dict:
     """Metrics of ``checkpoint`` (a :class:`~tailorme.learn.checkpoint.Checkpoint` or a path) on
     ``split`` of ``population``; optionally written as JSON and a skin-error heatmap PNG."""
     from .checkpoint import Checkpoint, load_checkpoint
-    from .data import population_hash, subject_arrays
+    from .data import subject_arrays
     from ..core.template import load_template
     from ..population.subjects import recipe_hash
 
@@ -233,14 +253,8 @@ def evaluate(checkpoint, population, split: str = "test", json_path=None, png_pa
     def sd(v):
         return float(np.std(v, ddof=1)) if len(v) > 1 else 0.0
 
-    trained = checkpoint.provenance.get("population", {})
     recipe = population.meta.get("recipe")
-    pop_hash = population_hash(subs, template)
-    expect = trained.get("hashes", {}).get(split)
-    known = trained.get("measurements", {}).get(split, {})
-    pairs = [(row, known[s.id]) for s, row in zip(subs, ma) if s.id in known]
-    diff = (1000.0 * max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in pairs)
-            if pairs else None)
+    match = training_match(checkpoint, subs, ma, template, split)
 
     res = {
         "sex": checkpoint.sex or population.sex, "split": split, "n_samples": len(subs),
@@ -260,9 +274,7 @@ def evaluate(checkpoint, population, split: str = "test", json_path=None, png_pa
         "tissue_latent_wrap_to_skin": resp["ratio"],
         "checkpoint": {"file": name, "sha256": checkpoint.meta.get("sha256")},
         "population": {"recipe": recipe, "recipe_hash": recipe_hash(recipe) if recipe else None,
-                       "hash": pop_hash,
-                       "hash_matches": None if expect is None else expect == pop_hash,
-                       "subjects_compared": len(pairs), "max_measurement_diff_mm": diff},
+                       **match},
     }
     if png_path is not None:
         skin_heatmap(png_path, template, vert[N_WRAP:],

@@ -36,7 +36,11 @@ from ..mesh.closest import NearestFaces, closest_point_on_triangles
 from ..mesh.geometry import adjacency, enclosed_volume, face_normals, vertex_normals
 from ..mesh.nricp import fit_surface, flipped
 
-ALGO_VERSION = "corr-1"
+#: corr-2: the nearest-face search and surface fit of mesh/closest and mesh/nricp (63c9a0d) and
+#: SuperLU in the NRICP solves (65cf8fd) changed the result without a new version; caches made
+#: before them are not reused. The result also differs between CPUs (BLAS / ATen kernels move
+#: the armpit by up to 6 mm): a population rebuilds bit for bit only with its correspondence.
+ALGO_VERSION = "corr-2"
 N_ANNY = 13718
 #: Anny's gender phenotype of each sex
 GENDER = {"male": 0.0, "female": 1.0}

@@ -139,5 +139,5 @@ def build_report(out, models: dict, populations: dict | None = None, quick: bool
     doc["summary"] = (f"{'Quick version (CI): a small population and few samples. ' if quick else ''}"
                       f"{n_rows} rows over {', '.join(doc['sexes'])}; every number computed "
                       f"by tailorme.report.experiments on the population named under each "
-                      f"sex, the published figures in their own row.")
+                      f"sex, the published figures in their own column.")
     return write_report(out, doc, images)

@@ -28,14 +28,19 @@ TABLES = (
      "the paper's Eq. 6; max vertex: the largest per-vertex Euclidean error averaged over the "
      "subjects (for the fit: the paper's Fig. 7). Every model's fit uses the same test "
      "subjects; seen in training: test subjects the network's own record says it trained or "
-     "validated on (0 for a fair comparison). mm.",
+     "validated on (0 for a fair comparison); the last row: how far the test subjects rebuilt "
+     "here are from those the network recorded at training (0: the same bodies; a generated "
+     "population rebuilds exactly only with the template-Anny correspondence it was made "
+     "with, which differs between CPUs). mm.",
      (("ae_wrap_mae_mm", "AE wrap MAE", 2), ("ae_skin_mae_mm", "AE skin MAE", 2),
       ("ae_mae_mm", "AE MAE, both layers", 2),
       ("ae_max_skin_vertex_error_mm", "AE max vertex error", 1),
       ("fit_skin_mae_mm", "fit skin MAE", 2), ("fit_wrap_mae_mm", "fit wrap MAE", 2),
       ("fit_max_skin_vertex_error_mm", "fit max vertex error", 1),
       ("n_fit", "fit subjects", 0),
-      ("n_test_seen_in_training", "test subjects seen in training", 0))),
+      ("n_test_seen_in_training", "test subjects seen in training", 0),
+      ("test_split_as_trained.max_measurement_diff_mm",
+       "test subjects vs the training record: largest measurement difference", 2))),
     ("Decoupling against the Cartesian ground truth",
      "Latent swap: each product sample X_kn decoded from the skeleton part of X_km's code and "
      "the soft-tissue part of X_ln's, against the true X_kn; recon: the same samples "
