@@ -366,7 +366,7 @@ def factor_row(split: Split, cfg: ReportConfig) -> tuple[dict, dict]:
     a = np.r_[np.arange(n_tr), rng.integers(n_tr, size=cfg.factor_pairs)]
     b = np.r_[np.arange(n_tr), rng.integers(n_tr, size=cfg.factor_pairs)]
     t0 = time.perf_counter()
-    xs_tr, _ = gen.generate(a, b)
+    xs_tr, ms_tr = gen.generate(a, b)
     lf = LinearFactorModel.fit(xs_tr[:, :N_WRAP], xs_tr[:, N_WRAP:])
     train_s = time.perf_counter() - t0
     skins, wraps = split.skins, split.wraps
@@ -386,9 +386,15 @@ def factor_row(split: Split, cfg: ReportConfig) -> tuple[dict, dict]:
         w1, s1 = lf.decode(zs, zt + dz)
         ratios.append(float(np.linalg.norm(w1 - rw, axis=2).mean()
                             / max(np.linalg.norm(s1 - rs, axis=2)[:, outside].mean(), 1e-12)))
-    # edits: least-norm code change along the regression of the measurements on the codes
-    z_tr = np.concatenate(lf.encode(split.x_train[:, :N_WRAP], split.x_train[:, N_WRAP:]), 1)
-    w = np.linalg.lstsq(np.c_[z_tr, np.ones(len(z_tr))], split.m_train, rcond=None)[0][:-1]
+    # edits: least-norm change of the standardised code along a ridge regression of the
+    # measurements on the codes of the samples it was fitted on (103 inputs: the 117 subjects
+    # alone would over-fit it)
+    z_tr = np.concatenate(lf.encode(xs_tr[:, :N_WRAP], xs_tr[:, N_WRAP:]), 1)
+    z_sd = np.maximum(z_tr.std(0), 1e-12)
+    a1 = np.c_[z_tr / z_sd, np.ones(len(z_tr))]
+    reg = 1e-2 * len(z_tr) * np.eye(a1.shape[1])
+    reg[-1, -1] = 0.0
+    w = np.linalg.solve(a1.T @ a1 + reg, a1.T @ ms_tr)[:-1]      # (k, 7), per code SD
     n = min(cfg.n_edits, len(skins))
     code = np.concatenate([zs[:n], zt[:n]], 1)
     k_s = zs.shape[1]
@@ -397,7 +403,7 @@ def factor_row(split: Split, cfg: ReportConfig) -> tuple[dict, dict]:
     for name, delta in EDITS:
         target = np.zeros(len(MEASUREMENTS))
         target[MEASUREMENTS.index(name)] = delta
-        dz = np.linalg.lstsq(w.T, target, rcond=None)[0]     # least norm: W^T dz = target
+        dz = np.linalg.lstsq(w.T, target, rcond=None)[0] * z_sd   # least norm: W^T u = target
         w1, s1 = lf.decode(code[:, :k_s] + dz[:k_s], code[:, k_s:] + dz[k_s:])
         dw, ds = w1 - rw[:n], s1 - rs[:n]
         after[name] = (wraps[:n] + dw, skins[:n] + ds)

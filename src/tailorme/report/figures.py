@@ -16,7 +16,14 @@ import numpy as np
 def _skin_panels(template, maps: dict, cmap: str, label: str):
     from ..core.render import MeshStyle, Panel
 
-    hi = max([float(np.nanmax(v)) for v in maps.values() if np.isfinite(v).any()] or [1.0])
+    vals = np.concatenate([np.asarray(v, float).ravel() for v in maps.values()])
+    vals = vals[np.isfinite(vals)]
+    # one scale for every column, saturating at the 99th percentile of all of them: one model
+    # far off (a short ablation run) must not wash out the others
+    hi = float(np.percentile(vals, 99)) if len(vals) else 1.0
+    top = float(vals.max()) if len(vals) else 1.0
+    if top > hi * 1.01:
+        label = f"{label}, saturated at {hi:.0f} (max {top:.0f})"
     return [Panel(name, [MeshStyle(template.mean_skin, template.skin_faces, scalars=v,
                                    cmap=cmap, clim=(0.0, max(hi, 1e-6)), label=label)])
             for name, v in maps.items()], hi
