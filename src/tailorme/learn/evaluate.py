@@ -9,8 +9,10 @@ machine.
 
 * ``wrap_mae_mm``, ``skin_mae_mm``, ``mae_mm``: mean absolute error (Eq. 6, ``1/(3n) ||X -
   X'||_1``) per sample in mm, mean over samples (``*_sd_mm``: sd over samples);
-* ``max_vertex_error_mm``: the largest per-vertex Euclidean error averaged over the samples
-  (paper Fig. 7: 13.9 mm female, 11.5 mm male), with a skin heatmap PNG (``png_path``);
+* ``max_vertex_error_mm``: the largest per-vertex Euclidean error of the reconstruction
+  averaged over the samples, with a skin heatmap PNG (``png_path``); the paper's Fig. 7
+  (13.9 mm female, 11.5 mm male) is the same statistic of fits from the skin alone, which
+  ``tailorme report`` gives as ``fit_max_skin_vertex_error_mm``;
 * ``bt_diag_mean``, ``bt_offdiag_rms``: the four quadruplet cross-correlation matrices (Eq. 4,
   as in training) on quadruplets of the split, mean diagonal and RMS off-diagonal entry
   (identity: 1 and 0), averaged over the four matrices (per matrix under ``bt``);
