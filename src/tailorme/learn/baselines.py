@@ -189,14 +189,12 @@ def evaluate_factor_model(model: LinearFactorModel, wraps, skins) -> dict:
     """On quadruplet rows (4Q, ...) in :func:`~.data.quadruplet_pairs` order: reconstruction,
     latent swap (as :func:`~.evaluate.latent_swap` does it for the network) and the wrap from
     the skin alone, mm."""
+    from .data import swap_partners
+
     wraps, skins = np.asarray(wraps, np.float64), np.asarray(skins, np.float64)
-    if len(wraps) % 4 or not len(wraps):
-        raise ValueError(f"expected whole quadruplets (4Q rows), got {len(wraps)}")
+    skel_of, soft_of = swap_partners(len(wraps))
     zs, zt = model.encode(wraps, skins)
     rw, rs = model.decode(zs, zt)
-    q = 4 * np.arange(len(wraps) // 4)[:, None]
-    skel_of = (q + np.array([1, 0, 3, 2])).reshape(-1)
-    soft_of = (q + np.array([2, 3, 0, 1])).reshape(-1)
     sw, ss = model.decode(zs[skel_of], zt[soft_of])
     fw, _ = model.decode(*model.from_skin(skins))
     return {"recon_wrap_mae_mm": mae_mm(rw, wraps), "recon_skin_mae_mm": mae_mm(rs, skins),

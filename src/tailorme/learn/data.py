@@ -86,6 +86,15 @@ def quadruplet_pairs(quads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return skel, tissue
 
 
+def swap_partners(n_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """For rows ``4q + (km, kn, lm, ln)`` (:func:`quadruplet_pairs`): the row sharing each
+    row's skeleton and the row sharing its soft tissue (the latent swap's two donors)."""
+    if n_rows % 4 or not n_rows:
+        raise ValueError(f"expected whole quadruplets (4Q rows), got {n_rows}")
+    q = 4 * np.arange(n_rows // 4)[:, None]
+    return (q + np.array([1, 0, 3, 2])).reshape(-1), (q + np.array([2, 3, 0, 1])).reshape(-1)
+
+
 #: Names the generation recipe (transfer frames "mean", blend 5 cm, float32 skins) in cache keys.
 SAMPLE_VERSION = "s1-mean-b0.05"
 

@@ -122,14 +122,12 @@ def latent_swap(model, xs: torch.Tensor, ms: torch.Tensor, batch: int = 8) -> di
     the true sample. -> ``{"wrap", "skin", "all"}`` swap MAE (Eq. 6, mm, mean over the 4Q
     swaps), ``{"recon_wrap", "recon_skin", "recon_all"}`` the reconstruction MAE of the same
     samples, and ``n``."""
+    from .data import swap_partners
+
     net = getattr(model, "module", model)
-    if len(xs) % 4 or not len(xs):
-        raise ValueError(f"expected whole quadruplets (4Q rows), got {len(xs)}")
+    skel_of, soft_of = (torch.from_numpy(i) for i in swap_partners(len(xs)))
     codes = torch.cat([net.code(xs[s:s + batch], ms[s:s + batch])
                        for s in range(0, len(xs), batch)])
-    q = 4 * torch.arange(len(xs) // 4)[:, None]
-    skel_of = (q + torch.tensor([1, 0, 3, 2])).reshape(-1)   # same skeleton, other tissue
-    soft_of = (q + torch.tensor([2, 3, 0, 1])).reshape(-1)   # same tissue, other skeleton
     soft = torch.from_numpy(net.layout.part("soft"))
     swapped = codes[skel_of].clone()
     swapped[:, soft] = codes[soft_of][:, soft]
