@@ -59,6 +59,25 @@ def test_fits_recover_a_body_the_model_can_represent(model, person, fits):
     assert fits["fast"].steps[0] == FitConfig().refine_steps == 10
 
 
+def test_fast_fit_extends_only_for_skins_far_from_the_model(model, template, person, fits):
+    """A skin the model cannot represent (head enlarged by 40 %, belly pushed 6 cm out) takes
+    the extension and ends closer than without it; the representable one in the same batch
+    keeps its 10 steps and its code."""
+    skin = person[1].skin
+    far = skin.copy()
+    head = np.flatnonzero(template.excluded_mask & (skin[:, 1] > skin[:, 1].max() - 0.25))
+    c = far[head].mean(0)
+    far[head] = c + 1.4 * (far[head] - c)
+    belly = np.exp(-((skin[:, 1] - 1.0) ** 2 + (skin[:, 0]) ** 2) / 0.01) * (skin[:, 2] > 0)
+    far[:, 2] += 0.06 * belly
+    both = Fitter(model, FitConfig())(np.stack([skin, far]))
+    plain = Fitter(model, FitConfig(extend_steps=0))(far)
+    assert both.steps[0] == 10 and both.steps[1] > 10
+    assert np.allclose(both.code[0], fits["fast"].code[0], atol=5e-4)
+    assert plain.skin_mae_mm[0] > FitConfig().extend_above_mm
+    assert both.skin_mae_mm[1] < 0.95 * plain.skin_mae_mm[0], (both.skin_mae_mm, plain.skin_mae_mm)
+
+
 def test_batched_fit_equals_single_fits(model, person, fits):
     skin = person[1].skin
     other = model.decode_layers(model.sample(1, seed=11))[0].skin

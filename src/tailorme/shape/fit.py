@@ -9,7 +9,8 @@ skin error ``mean |g_skin(z) - X|`` of the decoded sample over the 103-entry cod
   whose relative improvement is < 0.15 %; the returned code is one step past the last
   evaluated one (as the viewer returns it). Batched rows stop independently.
 * ``method="fast"`` (ours): an amortised start by the trained encoder followed by a few
-  refinement steps. The encoder needs both layers: the wrap is first guessed as the skin minus
+  refinement steps (and, for a skin still farther than ``extend_above_mm``, up to
+  ``extend_steps`` more; see below). The encoder needs both layers: the wrap is first guessed as the skin minus
   the mean soft-tissue offsets (rotated with the local surface normal), the skin girths are
   measured on the scan itself and the lengths on the guessed wrap; the decoded wrap replaces
   the guess for the next encoder pass (6 passes: each also re-centres the scan, see below;
@@ -18,6 +19,18 @@ skin error ``mean |g_skin(z) - X|`` of the decoded sample over the 103-entry cod
   the viewer's settings and the best evaluated code is kept. On 4 test subjects of the open
   population this gave a skin / wrap MAE of 4.3 / 3.6 mm against 5.0 / 4.5 mm for the paper's
   procedure (early model; see ``bench/fit_edit.py`` for the shipped one).
+
+Extension (ours, fast method): a body far from the population (severe obesity, extreme local
+shape) is still improving after the 10 refinement steps, mostly in E (head, hands), whose
+vertices the L1 objective counts like any other. Rows whose best skin error is above
+``extend_above_mm`` (5 mm) take up to ``extend_steps`` (40) more steps from their best code
+(fresh Adam moments, the same settings), stopping when no row improved by
+``extend_patience_rel`` (0.2 %) in ``extend_patience`` (8) steps; the best code is kept. On
+out-of-population bodies with 1 mm noise (``bench/out_of_population.py`` cases, female, shipped
+model, fitted as they stand) the skin error over all vertices went 11.04 -> 7.40 mm (every
+local change at +-3 SD; outside E 11.23 -> 10.42), 10.94 -> 8.08 mm (BMI 45; 12.98 -> 11.67),
+20.39 -> 16.93 mm (arms raised 20 degrees), for 22-38 more steps. Bodies the model spans
+(within 5 mm after 10 steps) are not affected.
 
 Translation (ours, ``translate=True``, the default): the decoder places every body where the
 population stands, so a scan already aligned to the model frame by Procrustes (turned about
@@ -70,6 +83,10 @@ class FitConfig:
     refine_steps: int = 10
     refine_lr: float = 0.075
     refine_betas: tuple[float, float] = (0.5, 0.5)
+    extend_above_mm: float = 5.0
+    extend_steps: int = 40
+    extend_patience: int = 8
+    extend_patience_rel: float = 0.002
     max_seconds: float = 300.0
     translate: bool = True
 
@@ -77,7 +94,8 @@ class FitConfig:
         if self.method not in METHODS:
             raise InvalidInputError(f"unknown fit method {self.method!r} (use "
                                     f"{' or '.join(METHODS)})")
-        for name in ("max_steps", "refine_steps", "encoder_passes"):
+        for name in ("max_steps", "refine_steps", "encoder_passes", "extend_steps",
+                     "extend_patience"):
             if not 0 <= getattr(self, name) <= 10_000:
                 raise InvalidInputError(f"FitConfig.{name} must be within 0 .. 10000")
         if not self.max_seconds > 0:
@@ -196,8 +214,18 @@ class Fitter:
                                                     True, deadline, progress)
         else:
             z0 = self.amortised_start(target)
-            code, steps, hist, stopped = self._adam(z0, target, cfg.refine_lr, cfg.refine_betas,
-                                                    cfg.refine_steps, False, deadline, progress)
+            code, steps, hist, stopped, loss = self._adam(
+                z0, target, cfg.refine_lr, cfg.refine_betas, cfg.refine_steps, False, deadline,
+                progress)
+            far = np.flatnonzero(1000.0 * loss > cfg.extend_above_mm)
+            if len(far) and cfg.extend_steps and stopped is None:
+                more, n_more, h_more, stopped, loss_more = self._adam(
+                    code[far], target[far], cfg.refine_lr, cfg.refine_betas, cfg.extend_steps,
+                    False, deadline, progress, patience=cfg.extend_patience)
+                better = loss_more < loss[far]
+                code[far[better]] = more[better]
+                steps[far] += n_more
+                hist = hist + h_more
         xt = self.model.decode(code).double()
         shift = self._shift(xt[:, N_WRAP:], torch.as_tensor(target, device=xt.device))
         x, shift = xt.cpu().numpy(), shift.cpu().numpy()
@@ -225,9 +253,12 @@ class Fitter:
         return code
 
     def _adam(self, z0, target, lr, betas, max_steps, viewer: bool, deadline: float,
-              progress=None):
-        """Adam on the codes; returns (codes, steps per row, loss history, what stopped it:
-        ``None`` for the stopping rule, ``"steps"`` or ``"seconds"`` for a bound)."""
+              progress=None, patience: int = 0):
+        """Adam on the codes; returns (codes, steps per row, loss history (mm, mean of the
+        rows), what stopped it: ``None`` for the stopping rule, ``"steps"`` or ``"seconds"``
+        for a bound; and for the refinement (not ``viewer``) the (B,) best loss in metres).
+        ``patience`` (refinement only): stop once no row's best loss improved by
+        ``extend_patience_rel`` over the last ``patience`` steps."""
         cfg, dev = self.config, self.model.device
         z = torch.tensor(z0, dtype=torch.float32, device=dev, requires_grad=True)
         tgt = torch.as_tensor(target, dtype=torch.float32, device=dev)
@@ -243,7 +274,7 @@ class Fitter:
             rows = torch.as_tensor(mask, device=dev)
             dst[rows] = z.detach()[rows]
 
-        stopped = None
+        stopped, since = None, 0
         for it in range(max_steps + (0 if viewer else 1)):
             if it and time.perf_counter() > deadline:
                 stopped = "seconds"
@@ -255,9 +286,13 @@ class Fitter:
             hist.append(float(1000 * loss.mean()))
             if progress is not None:
                 progress(it, max_steps, hist[-1])
+            gain = loss < best_loss * (1.0 - cfg.extend_patience_rel)
             take(best_code, loss < best_loss)
             best_loss = np.minimum(best_loss, loss)
             if not viewer and it == max_steps:
+                break
+            since = 0 if gain.any() else since + 1
+            if patience and it and since >= patience:
                 break
             imp, deg = np.maximum(best - loss, 0.0), np.maximum(loss - best, 0.0)
             best = np.minimum(best, loss)
@@ -282,4 +317,4 @@ class Fitter:
                 stopped = "steps"
             take(final, active)
             return final.double().cpu().numpy(), steps, hist, stopped
-        return best_code.double().cpu().numpy(), steps, hist, stopped
+        return best_code.double().cpu().numpy(), steps, hist, stopped, best_loss
