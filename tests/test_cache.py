@@ -52,3 +52,29 @@ def test_cached_warp_factor_warps_as_a_fresh_one(tmp_path, monkeypatch):
         assert "does not fit 5 centres" in str(exc)
     else:
         raise AssertionError("a factor of the wrong size was accepted")
+
+
+def test_template_bones_read_from_the_cache_as_parsed(template, tmp_path, monkeypatch):
+    """The bones OBJ is parsed once per machine; the cached arrays give the same mesh (parts
+    and names included) without parsing it again."""
+    import tailorme.core.template as tm
+    from tailorme.core.io import read_mesh
+
+    monkeypatch.setenv("TAILORME_CACHE", str(tmp_path))
+    parsed = read_mesh(template.path / "template_male_bones.obj")
+    calls = []
+    monkeypatch.setattr(tm, "read_mesh", lambda p: calls.append(p) or read_mesh(p))
+    old = template.forget("bones")
+    try:
+        first = template.bones
+        template.forget("bones")
+        again = template.bones
+    finally:
+        template.forget("bones")
+        if old is not None:
+            template.derived("bones", lambda: old)
+    assert len(calls) == 1 and len(list(tmp_path.glob("bones-*"))) == 1
+    for b in (first, again):
+        assert np.array_equal(b.vertices, parsed.vertices) and b.vertices.dtype == np.float64
+        assert np.array_equal(b.faces, parsed.faces) and b.faces.dtype == np.int64
+        assert b.parts == parsed.parts and len(b.parts) == 132

@@ -158,7 +158,23 @@ class Template:
         The female bones were never published; the female pipeline reuses these (see
         :mod:`tailorme.shape.post`).
         """
-        return self.derived("bones", lambda: read_mesh(self.path / "template_male_bones.obj"))
+        return self.derived("bones", self._read_bones)
+
+    def _read_bones(self) -> Mesh:
+        # parsing the 6 MB OBJ took 0.12 s of every cold fit; the arrays are cached on disk
+        # (memory-mapped; keyed by the template's hash)
+        from ..cache import cached_arrays
+
+        def build():
+            m = read_mesh(self.path / "template_male_bones.obj")
+            return {"vertices": m.vertices, "faces": m.faces,
+                    "part_names": np.array([p[0] for p in m.parts], dtype=str),
+                    "part_ranges": np.array([p[1:] for p in m.parts], np.int64).reshape(-1, 2)}
+
+        a = cached_arrays("bones", (self.hash, "bones-1"), build)
+        parts = tuple((str(n), int(b), int(e)) for n, (b, e) in zip(a["part_names"],
+                                                                    a["part_ranges"]))
+        return Mesh(np.asarray(a["vertices"]), np.asarray(a["faces"]), parts)
 
 
 def _hash_files(folder: Path) -> str:
