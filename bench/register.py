@@ -3,7 +3,9 @@ truth (:mod:`tailorme.register.synthetic`: Anny bodies the population never drew
 pose, other topologies, noise, holes, floor, clutter, frames and units).
 
 Per case: the vertex error of the registered standing skin against the truth outside E (mean /
-p95 mm, in the population frame, no alignment), the same of the registration in the scan's pose
+p95 mm, in the population frame, no alignment; and with the mean offset removed, since the
+standing skin's placement is the centroid alignment's and the truth's the population's, a
+translation the fitter estimates itself), the same of the registration in the scan's pose
 against the posed truth, the residuals both ways against the scan outside E (mean / p95 mm) and
 against the noise-free surface, the detected units / up / facing against the truth, the pose
 difference removed, and the seconds per step (wall) with the process CPU seconds and the cores
@@ -91,6 +93,11 @@ def run_case(template, name, sex, seed, opts) -> dict:
     out = ~template.excluded_mask
     k = {"m": 1.0, "cm": 100.0, "mm": 1000.0}[scan.info["units"]]
     err = np.linalg.norm(reg.standing - scan.truth, axis=1)
+    # the same with the placement removed: the standing skin sits where the centroid
+    # alignment puts it, the truth where the population's placement does; the fitter
+    # estimates that translation itself (FitConfig.translate)
+    offset = (reg.standing - scan.truth)[out].mean(0)
+    err_placed = np.linalg.norm(reg.standing - offset - scan.truth, axis=1)
     err_posed = np.linalg.norm(reg.in_scan - scan.truth_posed, axis=1) / k
     # residuals against the noise-free surface (the posed truth in template topology), both
     # ways, outside E, in the scan's pose (metres)
@@ -107,6 +114,8 @@ def run_case(template, name, sex, seed, opts) -> dict:
         "input_points": int(len(scan.vertices)), "input_faces": int(len(scan.faces)),
         "truth_pose_deg": {k2: round(v, 1) for k2, v in scan.info["pose_deg"].items()},
         "error_outside_e": _stats(err[out]), "error_all": _stats(err),
+        "error_placed_outside_e": _stats(err_placed[out]),
+        "placement_offset_mm": (1000 * offset).round(2).tolist(),
         "error_posed_outside_e": _stats(err_posed[out]),
         "residual_template_to_scan_outside_e": res["template_to_scan_outside_e"],
         "residual_scan_to_template_outside_e": res["scan_to_template_outside_e"],
@@ -215,6 +224,7 @@ def main(argv=None) -> int:
     ap.add_argument("--big", action="store_true", help="also the 300k-vertex speed case")
     ap.add_argument("--resume", action="store_true", help="keep the cases already in --json")
     ap.add_argument("--threads", type=int, default=2, help="torch / numba threads (default 2)")
+    ap.add_argument("--note", help="a line on the machine's state kept in --json (notes)")
     ap.add_argument("--unpose", type=int, default=0, metavar="N",
                     help="only the unposing experiment on N posed skins (kept in --json)")
     args = ap.parse_args(argv)
@@ -285,6 +295,15 @@ def _summary(rows, args) -> dict:
         "all_passed": bool(rows) and all(r["passed"] for r in rows),
         "error_outside_e_mean_mm": {"mean": _m([r["error_outside_e"]["mean_mm"] for r in good]),
                                     "worst": _x([r["error_outside_e"]["mean_mm"] for r in good])},
+        "error_placed_outside_e_mean_mm": {
+            "mean": _m([r["error_placed_outside_e"]["mean_mm"] for r in good]),
+            "worst": _x([r["error_placed_outside_e"]["mean_mm"] for r in good]),
+            "within_bar": sum(r["error_placed_outside_e"]["mean_mm"] <= BAR_ERROR_MM
+                              for r in good)},
+        # the same in the scan's own pose and frame (no unposing, no frame convention)
+        "error_posed_outside_e_mean_mm": {
+            "mean": _m([r["error_posed_outside_e"]["mean_mm"] for r in good]),
+            "worst": _x([r["error_posed_outside_e"]["mean_mm"] for r in good])},
         "residual_template_to_scan_outside_e_mean_mm": _m(
             [r["residual_template_to_scan_outside_e"]["mean_mm"] for r in good]),
         "residual_scan_to_template_outside_e_mean_mm": _m(
@@ -299,7 +318,7 @@ def _summary(rows, args) -> dict:
         summ["big"] = {"case": big[0]["case"], "points": big[0]["input_points"],
                        "seconds": big[0]["seconds"], "cpu_seconds": big[0]["cpu_seconds"],
                        "foreign_cores": big[0]["foreign_cores"]}
-    return {"summary": summ, "cases": rows}
+    return {"summary": summ, "cases": rows, **({"notes": args.note} if args.note else {})}
 
 
 def _m(x):

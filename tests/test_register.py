@@ -150,6 +150,11 @@ def test_register_cli_writes_skin_in_scan_and_json(tmp_path, template, raw_scan)
         assert k in doc
     assert set(doc["excluded_region"]) == {"head", "hand_l", "hand_r", "toes"}
     assert np.asarray(doc["transform"]).shape == (4, 4)
+    # the body fit ran from the three best build-grid entries and kept the lowest final cost
+    starts = doc["body_fit_starts"]
+    assert len(starts) == 3 and len({json.dumps(s["build"]) for s in starts}) == 3
+    assert [s["kept"] for s in starts].count(True) == 1
+    assert next(s for s in starts if s["kept"])["cost"] == min(s["cost"] for s in starts)
     # the arms were abducted 10-55 degrees: the fit removed a pose difference
     assert max(doc["pose_difference_deg"][k] for k in ("arm_l", "arm_r")) > 3.0
     r = doc["residuals"]
@@ -204,6 +209,26 @@ def test_bench_cases_meet_the_residual_bar(template, case):
     assert row["clean_template_to_surface_outside_e"]["mean_mm"] <= 2.0
     assert row["clean_surface_to_template_outside_e"]["mean_mm"] <= 2.0
     assert row["error_posed_outside_e"]["mean_mm"] <= 10.0
+
+
+def test_posable_body_soles_are_both_feet_facing_down(template):
+    """The points a floor holds flat (heels and balls of both feet): at the bottom of the rest
+    body, facing down, on both sides, and a small share of the fit's points."""
+    from tailorme.mesh.geometry import vertex_normals
+    from tailorme.population.correspondence import anny_to_template
+    from tailorme.register.body import SOLE_BAND, posable_body
+
+    body = posable_body(template, "female")
+    rest = anny_to_template(body.rest({**body.corr.phenotype,
+                                       **{k: 0.0 for k in body.local}})[0].double().numpy())
+    p = rest[body.fit_ids[body.sole]]
+    n = vertex_normals(rest, body.faces, weighting="area")[body.fit_ids[body.sole]]
+    assert (p[:, 1] < rest[:, 1].min() + SOLE_BAND).all() and (n[:, 1] < -0.5).all()
+    left, right = (p[:, 0] > 0).sum(), (p[:, 0] < 0).sum()
+    assert min(left, right) >= 15 and abs(left - right) <= 0.25 * max(left, right)
+    # heel to ball: the soles span the foot's length, not just its lowest spot
+    assert np.ptp(p[:, 2]) > 0.12
+    assert len(body.sole) < 0.05 * len(body.fit_ids)
 
 
 # --------------------------------------------------------------------------------------------

@@ -13,6 +13,12 @@ template's, ``Correspondence.pose``), conjugated into Anny's ``local-ref`` delta
 :mod:`tailorme.population.pose` does; their angles are the pose difference that
 :func:`unpose_matrices` removes.
 
+Basins: closest-point costs let a limb's surface slide along itself (a leg lengthened by
+standing on tiptoe and shortened at the thigh fits the same surface), so the fit is run from
+the three best entries of the coarse build grid and the one with the lowest final cost is
+kept (the cost ranks them as the vertex error against the truth does in most of the bench's
+cases), and on a floor the whole soles, not only the lowest points, stand on it.
+
 Frames: the fit works in the canonical scan frame (template orientation: +y up, facing +z).
 """
 
@@ -59,6 +65,11 @@ ROUNDS = ((0.10, 3, False), (0.05, 3, False), (0.02, 3, True), (0.01, 2, True),
 GRID_POINTS = 4000
 #: Values of weight, muscle and proportions tried (all combinations) before the fit.
 SHAPE_GRID = (0.2, 0.5, 0.8)
+#: Ranks (by chamfer) of the build-grid entries the Gauss-Newton rounds start from; the fit
+#: with the lowest final cost is kept. On 23 synthetic scans (``bench/register.py``) the final
+#: cost ranks the starts as their vertex error against the truth does in most cases; see
+#: ``bench/README.md`` for what 1, 3 and 6 starts gave.
+START_RANKS = (0, 1, 2)
 #: Arm abduction and elbow flexion (degrees from the standing pose) tried before the fit.
 ARM_GRID = (-35.0, -25.0, -15.0, -5.0, 5.0, 15.0, 30.0, 45.0)
 ELBOW_GRID = (-10.0, 0.0, 12.0, 24.0, 36.0, 50.0)
@@ -69,6 +80,9 @@ DEBUG: tuple = ()
 #: Floor contact: body points within FLOOR_BAND (m) of its lowest pair with the floor, each at
 #: FLOOR_WEIGHT times the weight of a scan pair.
 FLOOR_BAND, FLOOR_WEIGHT = 0.004, 5.0
+#: The soles (:attr:`PosableBody.sole`): body points within SOLE_BAND (m) of the rest body's
+#: lowest point that face down; on a floor they pair with it too (whole foot flat).
+SOLE_BAND = 0.015
 #: Weight of the point-to-point part of a closest-point residual (the rest is point-to-plane).
 POINT_WEIGHT = 0.2
 
@@ -173,6 +187,12 @@ class PosableBody:
         ref = self.rest({**self.corr.phenotype, **{k: 0.0 for k in self.local}})[0]
         pts = anny_to_template(ref[self.cover].double().numpy())
         self.fit_ids = self.cover[voxel_pick(pts, 0.02)]
+        # the soles: rows of fit_ids within SOLE_BAND of the rest body's lowest point, facing
+        # down (heels and balls of the feet; a person standing on a floor has both on it)
+        allp = anny_to_template(ref.double().numpy())
+        ny = vertex_normals(allp, self.faces, weighting="area")[self.fit_ids, 1]
+        y = allp[self.fit_ids, 1]
+        self.sole = np.flatnonzero((y < allp[:, 1].min() + SOLE_BAND) & (ny < -0.5))
 
     # shape -----------------------------------------------------------------------------------
     def anny_values(self, shape: dict) -> dict:
@@ -300,17 +320,19 @@ def posable_body(template: Template, sex: str) -> PosableBody:
 
 
 def _normal_equations(X: np.ndarray, Jx: np.ndarray, N: np.ndarray, scan: "_Scan",
-                      sigma: float, floor: bool = False):
+                      sigma: float, floor: np.ndarray | None = None):
     """Gauss-Newton normal equations (H (P+6, P+6), g (P+6,), robust cost) of the closest-point
     pairs both ways between body points X (n, 3) with unit normals N (n, 3) and the scan, for
     the unknowns (rigid rotation (3) about the centroid, translation (3), then the P columns of
     ``Jx`` (P, n, 3)). Residuals: point-to-plane along the target normal plus
     :data:`POINT_WEIGHT` point-to-point; iteratively reweighted Geman-McClure at scale
     ``sigma``; pairs beyond 3 sigma or with normals more than 60 degrees apart dropped (sign
-    ignored where the scan's normals are not oriented). With ``floor`` the body's lowest
-    points (within :data:`FLOOR_BAND` of its lowest) also pair with the floor plane y = 0, at
-    :data:`FLOOR_WEIGHT` times a scan pair's weight: where the soles are cut off with the
-    floor, the floor still fixes the length of the legs."""
+    ignored where the scan's normals are not oriented). With ``floor`` (rows of X: the
+    body's soles) those and the body's lowest points (within :data:`FLOOR_BAND` of its
+    lowest) also pair with the floor plane y = 0, at :data:`FLOOR_WEIGHT` times a scan pair's
+    weight: where the soles are cut off with the floor, the floor still fixes the length of
+    the legs, and heels and balls both on it keep the fit from lengthening the legs by
+    turning the ankles (on tiptoe) and shortening the thighs to match."""
     d1, j1 = scan.tree.query(X)
     d2, j2 = cKDTree(X).query(scan.p)
     # pairs: (body vertex, scan point, normal of the target side, normal of the source side)
@@ -323,8 +345,8 @@ def _normal_equations(X: np.ndarray, Jx: np.ndarray, N: np.ndarray, scan: "_Scan
     bi, sj, nt = bi[ok], sj[ok], nt[ok]
     d = X[bi] - scan.p[sj]
     mult = np.ones(len(bi))
-    if floor:
-        low = np.flatnonzero(X[:, 1] < X[:, 1].min() + FLOOR_BAND)
+    if floor is not None:
+        low = np.union1d(np.flatnonzero(X[:, 1] < X[:, 1].min() + FLOOR_BAND), floor)
         bi = np.r_[bi, low]
         d = np.r_[d, np.c_[np.zeros(len(low)), X[low, 1], np.zeros(len(low))]]
         nt = np.r_[nt, np.tile([0.0, 1.0, 0.0], (len(low), 1))]
@@ -400,12 +422,13 @@ def _floor_centre(X: np.ndarray) -> np.ndarray:
 
 def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriented: bool,
              height: float, seed: int = 0, rounds=ROUNDS, log=None,
-             floor: bool = False, try_turned: bool = True) -> BodyFit:
+             floor: bool = False, try_turned: bool = True, start: int | None = None) -> BodyFit:
     """Fit the posable body to scan points (k, 3) with normals (k, 3) in the canonical frame
     (floor or lowest point at y = 0, pelvis over the origin; ``oriented``: whether the
     normals' signs are known; ``floor``: the body stands on the plane y = 0; ``try_turned``:
     whether the scan may face -z, decided by the fit); ``height`` of the scan (m) starts the
-    height phenotype. -> :class:`BodyFit`."""
+    height phenotype; ``start``: fit from this rank of the build grid only (default: each of
+    :data:`START_RANKS`, the lowest final cost kept). -> :class:`BodyFit`."""
     t_start = time.perf_counter()
     scan = _Scan(points, normals, oriented)
     # the grids before Gauss-Newton compare coarse alternatives: a few thousand points do
@@ -435,7 +458,9 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
         log("facing: " + ", ".join(f"chamfer {v:.3f} turned by {k:.0f} deg"
                                    for k, v in scores.items()))
     # build: a coarse grid over weight x muscle x proportions (Anny blends these between
-    # anchor targets, where Gauss-Newton from the average body can settle on the wrong side)
+    # anchor targets, where Gauss-Newton from the average body can settle on the wrong side);
+    # the best STARTS of it are each fitted, and the lowest final cost is kept
+    starts = [shape]
     if SHAPE_GRID:
         rows = [dict(shape, weight=w, muscle=m, proportions=q) for w in SHAPE_GRID
                 for m in SHAPE_GRID for q in SHAPE_GRID]
@@ -447,11 +472,39 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
         for v in V:
             Xv = anny_to_template(v) @ R0.T
             sc.append(_chamfer(Xv - _floor_centre(Xv) + _floor_centre(Vt @ R0.T + t0), coarse))
-        shape = rows[int(np.argmin(sc))]
-        rest_v, rest_bp = body.rest(shape)
+        order = np.argsort(sc, kind="stable")
+        ranks = START_RANKS if start is None else (start,)
+        starts = [rows[order[i]] for i in ranks]
         if log:
-            log(f"build: weight {shape['weight']}, muscle {shape['muscle']}, proportions "
-                f"{shape['proportions']} (chamfer {min(sc):.3f})")
+            log("build: " + "; ".join(f"weight {r['weight']}, muscle {r['muscle']}, proportions "
+                                      f"{r['proportions']} (chamfer {sc[order[i]]:.3f})"
+                                      for i, r in zip(ranks, starts)))
+    fits = [_gauss_newton(body, scan, coarse, s0, R0, t0, rounds, floor, log) for s0 in starts]
+    costs = [f[4][-1] for f in fits]
+    shape, rv, R, t, history = fits[int(np.argmin(costs))]
+    pose = body.pose_tensor(rv.detach())
+    V_fit, T_fit = body.exact(shape, pose)
+    V_st, T_st = body.exact(shape, body.base)
+    rvn = rv.double().numpy()
+    angles = group_angles_deg(body.group_of, rvn)
+    report = {"shape": {k: round(v, 4) for k, v in body.anny_values(shape).items()},
+              "facing_turned": yaw0 != 0.0, "facing_chamfer": scores,
+              "pose_difference_deg": angles, "loss_per_round": history,
+              "starts": [{"build": {k: s0[k] for k in ("weight", "muscle", "proportions")},
+                          "cost": c, "kept": i == int(np.argmin(costs))}
+                         for i, (s0, c) in enumerate(zip(starts, costs))],
+              "seconds": round(time.perf_counter() - t_start, 3)}
+    return BodyFit(shape=shape, rotvecs=rvn, rotation=R, translation=t, vertices=V_fit,
+                   standing=V_st, pose=pose, standing_pose=body.base, transforms=T_fit,
+                   standing_transforms=T_st, report=report)
+
+
+def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log):
+    """The arm grid and the Gauss-Newton rounds of :func:`fit_body` from the build ``shape``
+    and rigid placement (R0, t0): (shape, rotation vectors (k, 3), R, t, cost per round)."""
+    ids = body.fit_ids
+    rv = torch.zeros(len(body.bones), 3)
+    rest_v, rest_bp = body.rest(shape)
     # arms: a coarse grid over abduction x elbow flexion per side before Gauss-Newton, which
     # from the standing pose stops at about half of a bent elbow (the hand pairs with the hip)
     for side in ("l", "r"):
@@ -505,7 +558,8 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
             Jx = anny_to_template(J.double().numpy()) @ R.T            # (P, n, 3)
             N = anny_to_template(np.einsum("nij,nj->ni", A.double().numpy(), n_rest)) @ R.T
             N /= np.linalg.norm(N, axis=1, keepdims=True)
-            H, g, cost = _normal_equations(X, Jx, N, scan, sigma, floor)
+            H, g, cost = _normal_equations(X, Jx, N, scan, sigma,
+                                           body.sole if floor else None)
             # priors: pose (about the standing pose), phenotypes, local changes (per side)
             reg = np.r_[np.zeros(6), stiff, ph_prior, np.tile(LOCAL_PRIOR / sd ** 2, 2)]
             off = np.r_[np.zeros(6), rv.numpy().ravel(), p0 + dph - ph_ref, cp, cm]
@@ -536,18 +590,7 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
         history.append(float(cost))
         if log:
             log(f"body fit, robust scale {sigma * 1000:.0f} mm: cost {cost:.3e}")
-    pose = body.pose_tensor(rv.detach())
-    V_fit, T_fit = body.exact(shape, pose)
-    V_st, T_st = body.exact(shape, body.base)
-    rvn = rv.double().numpy()
-    angles = group_angles_deg(body.group_of, rvn)
-    report = {"shape": {k: round(v, 4) for k, v in body.anny_values(shape).items()},
-              "facing_turned": yaw0 != 0.0, "facing_chamfer": scores,
-              "pose_difference_deg": angles, "loss_per_round": history,
-              "seconds": round(time.perf_counter() - t_start, 3)}
-    return BodyFit(shape=shape, rotvecs=rvn, rotation=R, translation=t, vertices=V_fit,
-                   standing=V_st, pose=pose, standing_pose=body.base, transforms=T_fit,
-                   standing_transforms=T_st, report=report)
+    return shape, rv, R, t, history
 
 
 def unpose_matrices(body: PosableBody, fit: BodyFit) -> np.ndarray:

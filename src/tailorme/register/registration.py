@@ -261,6 +261,7 @@ def register_scan(source, template: Template, sex: str, *, name: str = "scan", s
         "transform": transform.round(9).tolist(),
         "pose_difference_deg": pose_fit.report["pose_difference_deg"],
         "body_shape": fit.report["shape"],
+        "body_fit_starts": fit.report["starts"],
         "facing_turned_by_fit": fit.report["facing_turned"],
         "excluded_region": e_report,
         "residuals": residuals,
