@@ -17,7 +17,9 @@ Basins: closest-point costs let a limb's surface slide along itself (a leg lengt
 standing on tiptoe and shortened at the thigh fits the same surface), so the fit is run from
 the three best entries of the coarse build grid and the one with the lowest final cost is
 kept (the cost ranks them as the vertex error against the truth does in most of the bench's
-cases), and on a floor the whole soles, not only the lowest points, stand on it.
+cases); then the place of the knees and elbows along their limbs (:data:`SPLITS`: thigh
+longer and shank shorter, or the reverse) is tried and refitted, the lowest cost kept; and
+on a floor the whole soles, not only the lowest points, stand on it.
 
 Frames: the fit works in the canonical scan frame (template orientation: +y up, facing +z).
 """
@@ -61,6 +63,13 @@ LOCAL_PRIOR = 2e-8
 #: is re-linearised at the start of each.
 ROUNDS = ((0.10, 3, False), (0.05, 3, False), (0.02, 3, True), (0.01, 2, True),
           (0.006, 2, True))
+#: Limb length splits tried after the fit (local change pairs: one longer by SPLIT_STEP, the
+#: other shorter, and the reverse), each refitted by the last SPLIT_ROUNDS rounds; the lowest
+#: final cost, the fit's own refitted the same way included, is kept. A limb's surface slides
+#: along itself: where the knee or elbow sits is what Gauss-Newton does not move on its own.
+SPLITS = (("measure-upperleg-height-incr", "measure-lowerleg-height-incr"),
+          ("measure-upperarm-length-incr", "measure-lowerarm-length-incr"))
+SPLIT_STEP, SPLIT_ROUNDS = 0.6, 2
 #: Scan points (at most, about) of the grids over facing, build and arm pose.
 GRID_POINTS = 4000
 #: Values of weight, muscle and proportions tried (all combinations) before the fit.
@@ -482,6 +491,24 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
     fits = [_gauss_newton(body, scan, coarse, s0, R0, t0, rounds, floor, log) for s0 in starts]
     costs = [f[4][-1] for f in fits]
     shape, rv, R, t, history = fits[int(np.argmin(costs))]
+    splits = []
+    if SPLITS and SPLIT_ROUNDS and body.local:
+        tail = rounds[-SPLIT_ROUNDS:]
+        cands = [dict(shape)]
+        for a, b in SPLITS:
+            if a in shape and b in shape:
+                for d in (SPLIT_STEP, -SPLIT_STEP):
+                    cands.append(dict(shape, **{a: float(np.clip(shape[a] + d, -1.0, 1.0)),
+                                                b: float(np.clip(shape[b] - d, -1.0, 1.0))}))
+        refits = [_gauss_newton(body, scan, coarse, c0, R, t, tail, floor, None, rv0=rv)
+                  for c0 in cands]
+        k = int(np.argmin([f[4][-1] for f in refits]))
+        splits = [{"start": {n: round(c0[n], 3) for pair in SPLITS for n in pair if n in c0},
+                   "cost": f[4][-1], "kept": i == k} for i, (c0, f) in enumerate(zip(cands, refits))]
+        shape, rv, R, t, more = refits[k]
+        history = history + more
+        if log:
+            log(f"limb splits: kept candidate {k} of {len(cands)} (cost {more[-1]:.3e})")
     pose = body.pose_tensor(rv.detach())
     V_fit, T_fit = body.exact(shape, pose)
     V_st, T_st = body.exact(shape, body.base)
@@ -493,21 +520,23 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
               "starts": [{"build": {k: s0[k] for k in ("weight", "muscle", "proportions")},
                           "cost": c, "kept": i == int(np.argmin(costs))}
                          for i, (s0, c) in enumerate(zip(starts, costs))],
+              "limb_splits": splits,
               "seconds": round(time.perf_counter() - t_start, 3)}
     return BodyFit(shape=shape, rotvecs=rvn, rotation=R, translation=t, vertices=V_fit,
                    standing=V_st, pose=pose, standing_pose=body.base, transforms=T_fit,
                    standing_transforms=T_st, report=report)
 
 
-def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log):
+def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=None):
     """The arm grid and the Gauss-Newton rounds of :func:`fit_body` from the build ``shape``
-    and rigid placement (R0, t0): (shape, rotation vectors (k, 3), R, t, cost per round)."""
+    (its local changes included) and rigid placement (R0, t0), or from the pose ``rv0``
+    (k, 3) without the arm grid: (shape, rotation vectors (k, 3), R, t, cost per round)."""
     ids = body.fit_ids
-    rv = torch.zeros(len(body.bones), 3)
+    rv = torch.zeros(len(body.bones), 3) if rv0 is None else torch.as_tensor(rv0).float()
     rest_v, rest_bp = body.rest(shape)
     # arms: a coarse grid over abduction x elbow flexion per side before Gauss-Newton, which
     # from the standing pose stops at about half of a bent elbow (the hand pairs with the hip)
-    for side in ("l", "r"):
+    for side in ("l", "r") if rv0 is None else ():
         ab, el = body.arm_axes(side)
         ia, ie = body.group_of.index(f"arm_{side}"), body.group_of.index(f"elbow_{side}")
         grid = np.radians(np.stack(np.meshgrid(ARM_GRID, ELBOW_GRID, indexing="ij"), -1)
@@ -535,7 +564,7 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log):
                   np.full(n_ph, MAX_STEP[2]), np.full(2 * L, MAX_STEP[3])]
     tables = body.local_tables(shape)
     tv = (tables[0][:, :, ids].contiguous(), tables[1])
-    c = np.zeros(L)                                        # local changes, signed
+    c = np.array([shape.get(k, 0.0) for k in body.local])   # local changes, signed
     history = []
     for sigma, iters, local in rounds:
         v_ph, dV_ph, bp_ph, dP_ph = body.linearise(shape)

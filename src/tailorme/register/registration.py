@@ -262,6 +262,7 @@ def register_scan(source, template: Template, sex: str, *, name: str = "scan", s
         "pose_difference_deg": pose_fit.report["pose_difference_deg"],
         "body_shape": fit.report["shape"],
         "body_fit_starts": fit.report["starts"],
+        "body_fit_limb_splits": fit.report["limb_splits"],
         "facing_turned_by_fit": fit.report["facing_turned"],
         "excluded_region": e_report,
         "residuals": residuals,
