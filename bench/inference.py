@@ -3,9 +3,12 @@
 Measures, in one run, per scan (median over the scans):
 
 * ``fit_paper_s``: the paper's / viewer's Adam procedure (z0 = 0, lr 0.075, <= 100 steps);
-* ``fit_fast_s``: ours (encoder start from a guessed wrap, 2 encoder passes, 12 refinement
-  steps), with both methods' skin MAE (and wrap MAE against the ground truth when the scans
-  come from a population);
+* ``fit_fast_s``: ours (encoder start from a guessed wrap, 6 encoder passes, 10 refinement
+  steps, the extension for skins still above 5 mm), with both methods' skin MAE (and wrap
+  MAE against the ground truth when the scans come from a population);
+* ``tradeoff`` (``--tradeoff 6x10,3x5,...``): the fast fit with other encoder passes x
+  refinement steps on the same scans: median seconds, mean skin and wrap MAE (what the
+  latency goal costs in accuracy);
 * ``decode_s``: one decode of one code; ``post_s`` and each post-processing step
   (symmetrise + head stitch, smooth, resolve, shrink, bones, checks); ``edit_s``: the whole
   demo edit (fit, arms -38 mm and waist -50 mm, delta manipulation, post-processing);
@@ -107,6 +110,26 @@ def scans_of(args, model, template):
     return [ly.skin for ly in layers], [ly.wrap for ly in layers]
 
 
+def tradeoff_rows(spec: str, model, skins, wraps) -> dict:
+    """``"6x10,3x5"`` -> per setting (encoder passes x refinement steps) of the fast fit:
+    median seconds, mean skin MAE and mean wrap MAE (mm) over the scans."""
+    out = {}
+    for item in filter(None, spec.split(",")):
+        passes, steps = (int(v) for v in item.lower().split("x"))
+        fit = Fitter(model, FitConfig(encoder_passes=passes, refine_steps=steps))
+        ts, skin, wrap = [], [], []
+        for s, w in zip(skins, wraps):
+            t = time.perf_counter()
+            r = fit(s)
+            ts.append(time.perf_counter() - t)
+            skin.append(float(r.skin_mae_mm[0]))
+            wrap.append(float(1000 * np.abs(r.layers[0].wrap - w).mean()))
+        out[f"{passes}x{steps}"] = {"median_s": float(np.median(ts)),
+                                    "skin_mae_mm": float(np.mean(skin)),
+                                    "wrap_mae_mm": float(np.mean(wrap))}
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--sex", default="female")
@@ -123,6 +146,8 @@ def main(argv=None) -> int:
                    "(0: none)")
     p.add_argument("--no-first-ever", dest="first_ever", action="store_false",
                    help="skip the run with empty caches")
+    p.add_argument("--tradeoff", default="",
+                   help="fast-fit settings PASSESxSTEPS,... timed on the same scans")
     p.add_argument("--pose", default="standing", choices=("standing", "keep"),
                    help="--pose of the tailorme fit runs (keep: no Anny needed)")
     a = p.parse_args(argv)
@@ -169,6 +194,7 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     fitters["fast"](np.stack(skins))
     batched = (time.perf_counter() - t) / len(skins)
+    tradeoff = tradeoff_rows(a.tradeoff, model, skins, wraps)
     cold = cold_runs(a, skins, template) if a.cold_runs > 0 else {}
     res = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
     res.update(cold)
@@ -179,12 +205,17 @@ def main(argv=None) -> int:
                sex=model.sex, device=a.device, threads=torch.get_num_threads(),
                cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
                loadavg_1min=load0, loadavg_1min_after_cold=os.getloadavg()[0],
-               goals_s=GOALS, per_scan=rows)
+               goals_s=GOALS, tradeoff=tradeoff, per_scan=rows)
     print(f"{'metric':<32}{'value':>12}{'goal':>10}")
     for k, v in res.items():
         if isinstance(v, float):
             goal = GOALS.get(k)
             print(f"{k:<32}{v:>12.4g}{'' if goal is None else f'<= {goal:g}':>10}")
+    if tradeoff:
+        print(f"{'passes x steps':<16}{'median s':>10}{'skin mm':>10}{'wrap mm':>10}")
+        for k, r in tradeoff.items():
+            print(f"{k:<16}{r['median_s']:>10.3f}{r['skin_mae_mm']:>10.2f}"
+                  f"{r['wrap_mae_mm']:>10.2f}")
     if a.json:
         import json
 
