@@ -3,10 +3,9 @@ truth (:mod:`tailorme.register.synthetic`: Anny bodies the population never drew
 pose, other topologies, noise, holes, floor, clutter, frames and units).
 
 Per case: the vertex error of the registered standing skin against the truth outside E (mean /
-p95 mm, in the population frame, no alignment; and with the mean offset removed, since the
-standing skin's placement is the centroid alignment's and the truth's the population's, a
-translation the fitter estimates itself), the same of the registration in the scan's pose
-against the posed truth, the residuals both ways against the scan outside E (mean / p95 mm) and
+p95 mm, in the population frame, no alignment; and with the mean offset removed, a translation
+the fitter estimates itself), the same of the registration in the scan's pose against the
+posed truth, the residuals both ways against the scan outside E (mean / p95 mm) and
 against the noise-free surface, the detected units / up / facing against the truth, the pose
 difference removed, and the seconds per step (wall) with the process CPU seconds and the cores
 other processes kept busy (the machine is shared).
@@ -93,9 +92,9 @@ def run_case(template, name, sex, seed, opts) -> dict:
     out = ~template.excluded_mask
     k = {"m": 1.0, "cm": 100.0, "mm": 1000.0}[scan.info["units"]]
     err = np.linalg.norm(reg.standing - scan.truth, axis=1)
-    # the same with the placement removed: the standing skin sits where the centroid
-    # alignment puts it, the truth where the population's placement does; the fitter
-    # estimates that translation itself (FitConfig.translate)
+    # the same with the mean offset removed: a translation of the whole skin, which the
+    # fitter estimates itself (FitConfig.translate); it comes from where the fitted body
+    # stands against Anny's root, so shape errors (a trunk or leg length) are part of it
     offset = (reg.standing - scan.truth)[out].mean(0)
     err_placed = np.linalg.norm(reg.standing - offset - scan.truth, axis=1)
     err_posed = np.linalg.norm(reg.in_scan - scan.truth_posed, axis=1) / k
