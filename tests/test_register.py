@@ -155,13 +155,19 @@ def test_register_cli_writes_skin_in_scan_and_json(tmp_path, template, raw_scan)
     assert len(starts) == 3 and len({json.dumps(s["build"]) for s in starts}) == 3
     assert [s["kept"] for s in starts].count(True) == 1
     assert next(s for s in starts if s["kept"])["cost"] == min(s["cost"] for s in starts)
-    # then the knee's and the elbow's place along the limb: its own and four moved splits
+    # then the knee's and the elbow's place along the limb, in passes of shrinking steps:
+    # per pass its own and four moved splits, the lowest cost kept
+    from tailorme.register.body import SPLIT_STEPS
+
     splits = doc["body_fit_limb_splits"]
-    assert len(splits) == 5 and [s["kept"] for s in splits].count(True) == 1
-    assert next(s for s in splits if s["kept"])["cost"] == min(s["cost"] for s in splits)
-    legs = [s["start"]["measure-upperleg-height-incr"] - s["start"]["measure-lowerleg-height-incr"]
-            for s in splits]
-    assert np.ptp(legs) > 1.0
+    assert len(splits) == 5 * len(SPLIT_STEPS)
+    for step in SPLIT_STEPS:
+        one = [s for s in splits if s["step"] == step]
+        assert len(one) == 5 and [s["kept"] for s in one].count(True) == 1
+        assert next(s for s in one if s["kept"])["cost"] == min(s["cost"] for s in one)
+        legs = [s["start"]["measure-upperleg-height-incr"]
+                - s["start"]["measure-lowerleg-height-incr"] for s in one]
+        assert np.ptp(legs) > 1.6 * step
     # the arms were abducted 10-55 degrees: the fit removed a pose difference
     assert max(doc["pose_difference_deg"][k] for k in ("arm_l", "arm_r")) > 3.0
     r = doc["residuals"]

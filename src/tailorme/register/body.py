@@ -63,13 +63,16 @@ LOCAL_PRIOR = 2e-8
 #: is re-linearised at the start of each.
 ROUNDS = ((0.10, 3, False), (0.05, 3, False), (0.02, 3, True), (0.01, 2, True),
           (0.006, 2, True))
-#: Limb length splits tried after the fit (local change pairs: one longer by SPLIT_STEP, the
-#: other shorter, and the reverse), each refitted by the last SPLIT_ROUNDS rounds; the lowest
-#: final cost, the fit's own refitted the same way included, is kept. A limb's surface slides
-#: along itself: where the knee or elbow sits is what Gauss-Newton does not move on its own.
+#: Limb length splits tried after the fit, one pass per SPLIT_STEPS entry (local change pairs:
+#: one longer by the step, the other shorter, and the reverse), each refitted by the last
+#: SPLIT_ROUNDS rounds; the lowest final cost, the fit's own refitted the same way included,
+#: is kept and starts the next pass (a step of 0: the own refit only). A limb's surface
+#: slides along itself: where the knee or elbow sits is what Gauss-Newton does not move on
+#: its own. Passes 0.6 / 0.3 / 0.15 against 0.6 then two own refits, 7 of the bench's
+#: cases: 7.3 against 7.8 mm mean vertex error (``bench/README.md``).
 SPLITS = (("measure-upperleg-height-incr", "measure-lowerleg-height-incr"),
           ("measure-upperarm-length-incr", "measure-lowerarm-length-incr"))
-SPLIT_STEP, SPLIT_ROUNDS = 0.6, 2
+SPLIT_STEPS, SPLIT_ROUNDS = (0.6, 0.3, 0.15), 2
 #: Scan points (at most, about) of the grids over facing, build and arm pose.
 GRID_POINTS = 4000
 #: Values of weight, muscle and proportions tried (all combinations) before the fit.
@@ -492,23 +495,24 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
     costs = [f[4][-1] for f in fits]
     shape, rv, R, t, history = fits[int(np.argmin(costs))]
     splits = []
-    if SPLITS and SPLIT_ROUNDS and body.local:
+    for step in (SPLIT_STEPS if SPLITS and SPLIT_ROUNDS and body.local else ()):
         tail = rounds[-SPLIT_ROUNDS:]
         cands = [dict(shape)]
-        for a, b in SPLITS:
+        for a, b in SPLITS if step else ():     # step 0: the fit's own refit only
             if a in shape and b in shape:
-                for d in (SPLIT_STEP, -SPLIT_STEP):
+                for d in (step, -step):
                     cands.append(dict(shape, **{a: float(np.clip(shape[a] + d, -1.0, 1.0)),
                                                 b: float(np.clip(shape[b] - d, -1.0, 1.0))}))
         refits = [_gauss_newton(body, scan, coarse, c0, R, t, tail, floor, None, rv0=rv)
                   for c0 in cands]
         k = int(np.argmin([f[4][-1] for f in refits]))
-        splits = [{"start": {n: round(c0[n], 3) for pair in SPLITS for n in pair if n in c0},
-                   "cost": f[4][-1], "kept": i == k} for i, (c0, f) in enumerate(zip(cands, refits))]
+        splits += [{"step": step, "start": {n: round(c0[n], 3) for pair in SPLITS for n in pair
+                                            if n in c0},
+                    "cost": f[4][-1], "kept": i == k} for i, (c0, f) in enumerate(zip(cands, refits))]
         shape, rv, R, t, more = refits[k]
         history = history + more
         if log:
-            log(f"limb splits: kept candidate {k} of {len(cands)} (cost {more[-1]:.3e})")
+            log(f"limb splits +-{step}: kept candidate {k} of {len(cands)} (cost {more[-1]:.3e})")
     pose = body.pose_tensor(rv.detach())
     V_fit, T_fit = body.exact(shape, pose)
     V_st, T_st = body.exact(shape, body.base)
