@@ -1,10 +1,10 @@
 """The posable body of scan registration: Anny (PyPI ``anny``) fitted to a scan in its own
 standing pose, by shape (phenotypes) and pose (rotations of the bones of :data:`JOINTS`).
 
-The fit minimises robust closest-point losses both ways (Geman-McClure, point-to-plane with a
-small point-to-point part), with pairs farther than three robust scales or with disagreeing
-normals dropped, so that holes (where the body has no scan surface), clutter and noise do not
-pull it. For speed the loop does not run Anny's whole forward pass: the rest shape (vertices
+The fit minimises robust closest-point losses both ways (:mod:`.losses`: Geman-McClure,
+point-to-plane with a small point-to-point part), with pairs farther than three robust scales
+or with disagreeing normals dropped, so that holes (where the body has no scan surface),
+clutter and noise do not pull it. For speed the loop does not run Anny's whole forward pass: the rest shape (vertices
 and bone poses) is linearised in the phenotypes by one batched finite difference per round,
 Anny's own forward kinematics (:meth:`anny.Anny.get_bone_transforms`) poses the bones, and
 linear blend skinning with Anny's weights is done here in torch. Rotations are world-frame
@@ -32,13 +32,13 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
 from ..core.template import Template
 from ..mesh.geometry import vertex_normals
 from ..population.correspondence import (N_ANNY, anny_model, anny_to_template, correspondence,
                                          posed, reference_phenotype)
 from ..population.pose import pose_rig
+from .losses import ScanPoints, chamfer, floor_centre, normal_equations, rigid_icp
 
 #: Joint group -> Anny bones whose rotation the fit adjusts (both sides where named .L/.R).
 JOINTS = {
@@ -89,14 +89,9 @@ ELBOW_GRID = (-10.0, 0.0, 12.0, 24.0, 36.0, 50.0)
 #: change (each parameter; the whole step is scaled down to the tightest).
 MAX_STEP = (0.12, 0.03, 0.08, 0.15)
 DEBUG: tuple = ()
-#: Floor contact: body points within FLOOR_BAND (m) of its lowest pair with the floor, each at
-#: FLOOR_WEIGHT times the weight of a scan pair.
-FLOOR_BAND, FLOOR_WEIGHT = 0.004, 5.0
 #: The soles (:attr:`PosableBody.sole`): body points within SOLE_BAND (m) of the rest body's
 #: lowest point that face down; on a floor they pair with it too (whole foot flat).
 SOLE_BAND = 0.015
-#: Weight of the point-to-point part of a closest-point residual (the rest is point-to-plane).
-POINT_WEIGHT = 0.2
 
 
 class _Param(NamedTuple):
@@ -327,111 +322,6 @@ def posable_body(template: Template, sex: str) -> PosableBody:
     return template.derived(("register_body", sex), lambda: PosableBody(template, sex))
 
 
-# --------------------------------------------------------------------------------------------
-# losses
-
-
-def _normal_equations(X: np.ndarray, Jx: np.ndarray, N: np.ndarray, scan: "_Scan",
-                      sigma: float, floor: np.ndarray | None = None):
-    """Gauss-Newton normal equations (H (P+6, P+6), g (P+6,), robust cost) of the closest-point
-    pairs both ways between body points X (n, 3) with unit normals N (n, 3) and the scan, for
-    the unknowns (rigid rotation (3) about the centroid, translation (3), then the P columns of
-    ``Jx`` (P, n, 3)). Residuals: point-to-plane along the target normal plus
-    :data:`POINT_WEIGHT` point-to-point; iteratively reweighted Geman-McClure at scale
-    ``sigma``; pairs beyond 3 sigma or with normals more than 60 degrees apart dropped (sign
-    ignored where the scan's normals are not oriented). With ``floor`` (rows of X: the
-    body's soles) those and the body's lowest points (within :data:`FLOOR_BAND` of its
-    lowest) also pair with the floor plane y = 0, at :data:`FLOOR_WEIGHT` times a scan pair's
-    weight: where the soles are cut off with the floor, the floor still fixes the length of
-    the legs, and heels and balls both on it keep the fit from lengthening the legs by
-    turning the ankles (on tiptoe) and shortening the thighs to match."""
-    d1, j1 = scan.tree.query(X)
-    d2, j2 = cKDTree(X).query(scan.p)
-    # pairs: (body vertex, scan point, normal of the target side, normal of the source side)
-    bi = np.r_[np.arange(len(X)), j2]
-    sj = np.r_[j1, np.arange(len(scan.p))]
-    nt = np.r_[scan.n[j1], N[j2]]
-    ns = np.r_[N, scan.n]
-    c = np.einsum("ij,ij->i", nt, ns)
-    ok = (np.r_[d1, d2] < 3 * sigma) & ((np.abs(c) if not scan.oriented else c) > 0.5)
-    bi, sj, nt = bi[ok], sj[ok], nt[ok]
-    d = X[bi] - scan.p[sj]
-    mult = np.ones(len(bi))
-    if floor is not None:
-        low = np.union1d(np.flatnonzero(X[:, 1] < X[:, 1].min() + FLOOR_BAND), floor)
-        bi = np.r_[bi, low]
-        d = np.r_[d, np.c_[np.zeros(len(low)), X[low, 1], np.zeros(len(low))]]
-        nt = np.r_[nt, np.tile([0.0, 1.0, 0.0], (len(low), 1))]
-        mult = np.r_[mult, np.full(len(low), FLOOR_WEIGHT)]
-    plane = np.einsum("ij,ij->i", d, nt)
-    r2 = plane ** 2 + POINT_WEIGHT * (d ** 2).sum(1)
-    w = sigma ** 4 / (r2 + sigma ** 2) ** 2                       # IRLS weight of GM
-    cost = float((sigma ** 2 * r2 / (r2 + sigma ** 2)).mean()) if len(r2) else 0.0
-    w = mult * w / max(len(w), 1)
-    # per body vertex: M_i = sum_pairs w (n n^T + beta I), b_i = M-weighted residual sum
-    n = len(X)
-    outer = w[:, None, None] * (nt[:, :, None] * nt[:, None, :] + POINT_WEIGHT * np.eye(3))
-    M = np.zeros((n, 3, 3))
-    np.add.at(M, bi, outer)
-    b = np.zeros((n, 3))
-    np.add.at(b, bi, np.einsum("pij,pj->pi", outer, d))
-    used = np.flatnonzero(M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2] > 0)
-    q = X[used] - X.mean(0)
-    Jp = np.empty((len(used), 3, 6 + len(Jx)))
-    Jp[:, :, :3] = -skew(q)                                      # d(x)/d(dw) = -[q]x
-    Jp[:, :, 3:6] = np.eye(3)
-    Jp[:, :, 6:] = Jx[:, used].transpose(1, 2, 0)
-    K = M[used] @ Jp
-    P = Jp.shape[2]
-    H = Jp.reshape(-1, P).T @ K.reshape(-1, P)
-    g = Jp.reshape(-1, P).T @ b[used].reshape(-1)
-    return H, g, cost
-
-
-def skew(q: np.ndarray) -> np.ndarray:
-    """(n, 3) -> (n, 3, 3) cross-product matrices [q]x."""
-    z = np.zeros(len(q))
-    return np.stack([np.stack([z, -q[:, 2], q[:, 1]], -1), np.stack([q[:, 2], z, -q[:, 0]], -1),
-                     np.stack([-q[:, 1], q[:, 0], z], -1)], 1)
-
-
-class _Scan:
-    def __init__(self, points, normals, oriented):
-        self.p, self.n, self.oriented = points, normals, oriented
-        self.tree = cKDTree(points)
-
-
-def _chamfer(X: np.ndarray, scan: _Scan, sigma: float = 0.03) -> float:
-    """Symmetric robust chamfer (Geman-McClure, 0..2) of body points X (n, 3) and the scan."""
-    d1 = scan.tree.query(X)[0]
-    d2 = cKDTree(X).query(scan.p)[0]
-    rho = lambda d: (d ** 2 / (d ** 2 + sigma ** 2)).mean()  # noqa: E731
-    return float(rho(d1) + rho(d2))
-
-
-def _rigid_icp(X: np.ndarray, scan: _Scan, iters: int = 15):
-    """Trimmed rigid ICP (both ways, 80 % nearest pairs) of X (n, 3) onto the scan:
-    (R (3, 3), t (3,)) with aligned = X @ R.T + t."""
-    R, t = np.eye(3), np.zeros(3)
-    for _ in range(iters):
-        A = X @ R.T + t
-        d1, j1 = scan.tree.query(A)
-        d2, j2 = cKDTree(A).query(scan.p)
-        a = np.r_[A[d1 <= np.percentile(d1, 80)], A[j2[d2 <= np.percentile(d2, 80)]]]
-        b = np.r_[scan.p[j1[d1 <= np.percentile(d1, 80)]], scan.p[d2 <= np.percentile(d2, 80)]]
-        U, _, Wt = np.linalg.svd((a - a.mean(0)).T @ (b - b.mean(0)))
-        Q = (U @ np.diag([1, 1, np.sign(np.linalg.det(U @ Wt))]) @ Wt).T
-        R, t = Q @ R, Q @ (t - a.mean(0)) + b.mean(0)
-    return R, t
-
-
-def _floor_centre(X: np.ndarray) -> np.ndarray:
-    y = X[:, 1]
-    h = (y - y.min()) / np.ptp(y)
-    mid = X[(h > 0.4) & (h < 0.6)].mean(0)
-    return np.array([mid[0], y.min(), mid[2]])
-
-
 def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriented: bool,
              height: float, seed: int = 0, rounds=ROUNDS, log=None,
              floor: bool = False, try_turned: bool = True, start: int | None = None) -> BodyFit:
@@ -442,10 +332,10 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
     height phenotype; ``start``: fit from this rank of the build grid only (default: each of
     :data:`START_RANKS`, the lowest final cost kept). -> :class:`BodyFit`."""
     t_start = time.perf_counter()
-    scan = _Scan(points, normals, oriented)
+    scan = ScanPoints(points, normals, oriented)
     # the grids before Gauss-Newton compare coarse alternatives: a few thousand points do
     step = max(1, len(points) // GRID_POINTS)
-    coarse = _Scan(points[::step], normals[::step], oriented)
+    coarse = ScanPoints(points[::step], normals[::step], oriented)
     shape = {k: 0.0 for k in body.params}
     shape.update(reference_phenotype(body.sex, float(np.clip(height, 1.3, 2.1))))
     rv = torch.zeros(len(body.bones), 3)
@@ -460,18 +350,18 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
         c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
         Ry = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
         X = Vt @ Ry.T
-        X = X - _floor_centre(X)
-        R, t = _rigid_icp(X, coarse)
-        scores[yaw] = _chamfer(X @ R.T + t, coarse)
+        X = X - floor_centre(X)
+        R, t = rigid_icp(X, coarse)
+        scores[yaw] = chamfer(X @ R.T + t, coarse)
         if best is None or scores[yaw] < scores[best[0]]:
-            best = (yaw, R @ Ry, R @ (-_floor_centre(Vt @ Ry.T)) + t)
+            best = (yaw, R @ Ry, R @ (-floor_centre(Vt @ Ry.T)) + t)
     yaw0, R0, t0 = best
     if log:
         log("facing: " + ", ".join(f"chamfer {v:.3f} turned by {k:.0f} deg"
                                    for k, v in scores.items()))
     # build: a coarse grid over weight x muscle x proportions (Anny blends these between
     # anchor targets, where Gauss-Newton from the average body can settle on the wrong side);
-    # the best STARTS of it are each fitted, and the lowest final cost is kept
+    # the START_RANKS best of it are each fitted, and the lowest final cost is kept
     starts = [shape]
     if SHAPE_GRID:
         rows = [dict(shape, weight=w, muscle=m, proportions=q) for w in SHAPE_GRID
@@ -483,7 +373,7 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
         sc = []
         for v in V:
             Xv = anny_to_template(v) @ R0.T
-            sc.append(_chamfer(Xv - _floor_centre(Xv) + _floor_centre(Vt @ R0.T + t0), coarse))
+            sc.append(chamfer(Xv - floor_centre(Xv) + floor_centre(Vt @ R0.T + t0), coarse))
         order = np.argsort(sc, kind="stable")
         ranks = START_RANKS if start is None else (start,)
         starts = [rows[order[i]] for i in ranks]
@@ -494,25 +384,9 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
     fits = [_gauss_newton(body, scan, coarse, s0, R0, t0, rounds, floor, log) for s0 in starts]
     costs = [f[4][-1] for f in fits]
     shape, rv, R, t, history = fits[int(np.argmin(costs))]
-    splits = []
-    for step in (SPLIT_STEPS if SPLITS and SPLIT_ROUNDS and body.local else ()):
-        tail = rounds[-SPLIT_ROUNDS:]
-        cands = [dict(shape)]
-        for a, b in SPLITS if step else ():     # step 0: the fit's own refit only
-            if a in shape and b in shape:
-                for d in (step, -step):
-                    cands.append(dict(shape, **{a: float(np.clip(shape[a] + d, -1.0, 1.0)),
-                                                b: float(np.clip(shape[b] - d, -1.0, 1.0))}))
-        refits = [_gauss_newton(body, scan, coarse, c0, R, t, tail, floor, None, rv0=rv)
-                  for c0 in cands]
-        k = int(np.argmin([f[4][-1] for f in refits]))
-        splits += [{"step": step, "start": {n: round(c0[n], 3) for pair in SPLITS for n in pair
-                                            if n in c0},
-                    "cost": f[4][-1], "kept": i == k} for i, (c0, f) in enumerate(zip(cands, refits))]
-        shape, rv, R, t, more = refits[k]
-        history = history + more
-        if log:
-            log(f"limb splits +-{step}: kept candidate {k} of {len(cands)} (cost {more[-1]:.3e})")
+    shape, rv, R, t, more, splits = _limb_splits(body, scan, coarse, shape, rv, R, t, rounds,
+                                                 floor, log)
+    history = history + more
     pose = body.pose_tensor(rv.detach())
     V_fit, T_fit = body.exact(shape, pose)
     V_st, T_st = body.exact(shape, body.base)
@@ -529,6 +403,30 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
     return BodyFit(shape=shape, rotvecs=rvn, rotation=R, translation=t, vertices=V_fit,
                    standing=V_st, pose=pose, standing_pose=body.base, transforms=T_fit,
                    standing_transforms=T_st, report=report)
+
+
+def _limb_splits(body, scan, coarse, shape, rv, R, t, rounds, floor, log):
+    """The passes of :data:`SPLIT_STEPS` over :data:`SPLITS` after a fit (``shape``, pose
+    ``rv``, placement R, t): (shape, rv, R, t, cost per refit round, JSON-ready candidates)."""
+    history, report = [], []
+    for step in (SPLIT_STEPS if SPLITS and SPLIT_ROUNDS and body.local else ()):
+        cands = [dict(shape)]
+        for a, b in SPLITS if step else ():     # step 0: the fit's own refit only
+            if a in shape and b in shape:
+                for d in (step, -step):
+                    cands.append(dict(shape, **{a: float(np.clip(shape[a] + d, -1.0, 1.0)),
+                                                b: float(np.clip(shape[b] - d, -1.0, 1.0))}))
+        refits = [_gauss_newton(body, scan, coarse, c0, R, t, rounds[-SPLIT_ROUNDS:], floor,
+                                None, rv0=rv) for c0 in cands]
+        k = int(np.argmin([f[4][-1] for f in refits]))
+        report += [{"step": step, "cost": f[4][-1], "kept": i == k,
+                    "start": {n: round(c0[n], 3) for pair in SPLITS for n in pair if n in c0}}
+                   for i, (c0, f) in enumerate(zip(cands, refits))]
+        shape, rv, R, t, more = refits[k]
+        history += more
+        if log:
+            log(f"limb splits +-{step}: kept candidate {k} of {len(cands)} (cost {more[-1]:.3e})")
+    return shape, rv, R, t, history, report
 
 
 def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=None):
@@ -550,7 +448,7 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=Non
         RV[:, ie] = torch.from_numpy(grid[:, 1:] * el).float()
         with torch.no_grad():
             V = body.batch(RV, rest_v[ids], rest_bp, ids).double().numpy()
-        sc = [_chamfer(anny_to_template(v) @ R0.T + t0, coarse) for v in V]
+        sc = [chamfer(anny_to_template(v) @ R0.T + t0, coarse) for v in V]
         rv = RV[int(np.argmin(sc))].clone()
         if log:
             log(f"arm {side}: abduction {np.degrees(grid[int(np.argmin(sc))]).round(0)} "
@@ -591,7 +489,7 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=Non
             Jx = anny_to_template(J.double().numpy()) @ R.T            # (P, n, 3)
             N = anny_to_template(np.einsum("nij,nj->ni", A.double().numpy(), n_rest)) @ R.T
             N /= np.linalg.norm(N, axis=1, keepdims=True)
-            H, g, cost = _normal_equations(X, Jx, N, scan, sigma,
+            H, g, cost = normal_equations(X, Jx, N, scan, sigma,
                                            body.sole if floor else None)
             # priors: pose (about the standing pose), phenotypes, local changes (per side)
             reg = np.r_[np.zeros(6), stiff, ph_prior, np.tile(LOCAL_PRIOR / sd ** 2, 2)]

@@ -25,7 +25,8 @@ from ..mesh.geometry import vertex_normals
 from ..population.correspondence import (anny_to_template, placement_map, template_to_anny,
                                          to_template)
 from .body import (LOCAL_PRIOR, MAX_STEP, PHEN_PRIOR, PHENOTYPES, POSE_PRIOR, BodyFit, PosableBody,
-                   group_angles_deg, posable_body, rotvec_matrix, skew, unpose_matrices)
+                   group_angles_deg, posable_body, rotvec_matrix, unpose_matrices)
+from .losses import skew
 
 #: Gauss-Newton steps of :func:`fit_pose_to_skin`.
 POSE_STEPS = 10
