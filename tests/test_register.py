@@ -159,15 +159,16 @@ def test_register_cli_writes_skin_in_scan_and_json(tmp_path, template, raw_scan)
     # per pass its own and four moved splits, the lowest cost kept
     from tailorme.register.body import SPLIT_STEPS
 
+    # (a pass of step 0 is the fit's own refit alone)
     splits = doc["body_fit_limb_splits"]
-    assert len(splits) == 5 * len(SPLIT_STEPS)
+    assert len(splits) == sum(5 if step else 1 for step in SPLIT_STEPS)
     for step in SPLIT_STEPS:
         one = [s for s in splits if s["step"] == step]
-        assert len(one) == 5 and [s["kept"] for s in one].count(True) == 1
+        assert len(one) == (5 if step else 1) and [s["kept"] for s in one].count(True) == 1
         assert next(s for s in one if s["kept"])["cost"] == min(s["cost"] for s in one)
         legs = [s["start"]["measure-upperleg-height-incr"]
                 - s["start"]["measure-lowerleg-height-incr"] for s in one]
-        assert np.ptp(legs) > 1.6 * step
+        assert np.ptp(legs) > 1.6 * step if step else len(legs) == 1
     # the arms were abducted 10-55 degrees: the fit removed a pose difference
     assert max(doc["pose_difference_deg"][k] for k in ("arm_l", "arm_r")) > 3.0
     r = doc["residuals"]

@@ -69,10 +69,11 @@ ROUNDS = ((0.10, 3, False), (0.05, 3, False), (0.02, 3, True), (0.01, 2, True),
 #: is kept and starts the next pass (a step of 0: the own refit only). A limb's surface
 #: slides along itself: where the knee or elbow sits is what Gauss-Newton does not move on
 #: its own. Passes 0.6 / 0.3 / 0.15 against 0.6 then two own refits, 7 of the bench's
-#: cases: 7.3 against 7.8 mm mean vertex error (``bench/README.md``).
+#: cases: 7.3 against 7.8 mm mean vertex error; the last own refit: 3.7 -> 3.3 mm over all
+#: 23 (``bench/README.md``).
 SPLITS = (("measure-upperleg-height-incr", "measure-lowerleg-height-incr"),
           ("measure-upperarm-length-incr", "measure-lowerarm-length-incr"))
-SPLIT_STEPS, SPLIT_ROUNDS = (0.6, 0.3, 0.15), 2
+SPLIT_STEPS, SPLIT_ROUNDS = (0.6, 0.3, 0.15, 0.0), 2
 #: Scan points (at most, about) of the grids over facing, build and arm pose.
 GRID_POINTS = 4000
 #: Values of weight, muscle and proportions tried (all combinations) before the fit.
