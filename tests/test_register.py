@@ -162,8 +162,8 @@ def test_register_cli_writes_skin_in_scan_and_json(tmp_path, template, raw_scan)
     # (a pass of step 0 is the fit's own refit alone)
     splits = doc["body_fit_limb_splits"]
     assert len(splits) == sum(5 if step else 1 for step in SPLIT_STEPS)
-    for step in SPLIT_STEPS:
-        one = [s for s in splits if s["step"] == step]
+    for n_pass, step in enumerate(SPLIT_STEPS):
+        one = [s for s in splits if s["pass"] == n_pass]
         assert len(one) == (5 if step else 1) and [s["kept"] for s in one].count(True) == 1
         assert next(s for s in one if s["kept"])["cost"] == min(s["cost"] for s in one)
         legs = [s["start"]["measure-upperleg-height-incr"]

@@ -4,10 +4,11 @@ standing pose, by shape (phenotypes) and pose (rotations of the bones of :data:`
 The fit minimises robust closest-point losses both ways (:mod:`.losses`: Geman-McClure,
 point-to-plane with a small point-to-point part), with pairs farther than three robust scales
 or with disagreeing normals dropped, so that holes (where the body has no scan surface),
-clutter and noise do not pull it. For speed the loop does not run Anny's whole forward pass: the rest shape (vertices
-and bone poses) is linearised in the phenotypes by one batched finite difference per round,
-Anny's own forward kinematics (:meth:`anny.Anny.get_bone_transforms`) poses the bones, and
-linear blend skinning with Anny's weights is done here in torch. Rotations are world-frame
+clutter and noise do not pull it. For speed the loop does not run Anny's whole forward pass:
+the rest shape (vertices and bone poses) is linearised in the phenotypes by one batched
+finite difference per round, Anny's own forward kinematics
+(:meth:`anny.Anny.get_bone_transforms`) poses the bones, and linear blend skinning with
+Anny's weights is done here in torch. Rotations are world-frame
 rotation vectors about each bone's head, in the frame of the model's standing pose (the
 template's, ``Correspondence.pose``), conjugated into Anny's ``local-ref`` deltas as
 :mod:`tailorme.population.pose` does; their angles are the pose difference that
@@ -69,11 +70,11 @@ ROUNDS = ((0.10, 3, False), (0.05, 3, False), (0.02, 3, True), (0.01, 2, True),
 #: is kept and starts the next pass (a step of 0: the own refit only). A limb's surface
 #: slides along itself: where the knee or elbow sits is what Gauss-Newton does not move on
 #: its own. Passes 0.6 / 0.3 / 0.15 against 0.6 then two own refits, 7 of the bench's
-#: cases: 7.3 against 7.8 mm mean vertex error; the last own refit: 3.7 -> 3.3 mm over all
-#: 23 (``bench/README.md``).
+#: cases: 7.3 against 7.8 mm mean vertex error; two own refits after them: 3.7 -> 3.1 mm over
+#: all 23 (``bench/README.md``; the fit is still converging there).
 SPLITS = (("measure-upperleg-height-incr", "measure-lowerleg-height-incr"),
           ("measure-upperarm-length-incr", "measure-lowerarm-length-incr"))
-SPLIT_STEPS, SPLIT_ROUNDS = (0.6, 0.3, 0.15, 0.0), 2
+SPLIT_STEPS, SPLIT_ROUNDS = (0.6, 0.3, 0.15, 0.0, 0.0), 2
 #: Scan points (at most, about) of the grids over facing, build and arm pose.
 GRID_POINTS = 4000
 #: Values of weight, muscle and proportions tried (all combinations) before the fit.
@@ -410,7 +411,7 @@ def _limb_splits(body, scan, coarse, shape, rv, R, t, rounds, floor, log):
     """The passes of :data:`SPLIT_STEPS` over :data:`SPLITS` after a fit (``shape``, pose
     ``rv``, placement R, t): (shape, rv, R, t, cost per refit round, JSON-ready candidates)."""
     history, report = [], []
-    for step in (SPLIT_STEPS if SPLITS and SPLIT_ROUNDS and body.local else ()):
+    for n_pass, step in enumerate(SPLIT_STEPS if SPLITS and SPLIT_ROUNDS and body.local else ()):
         cands = [dict(shape)]
         for a, b in SPLITS if step else ():     # step 0: the fit's own refit only
             if a in shape and b in shape:
@@ -420,7 +421,7 @@ def _limb_splits(body, scan, coarse, shape, rv, R, t, rounds, floor, log):
         refits = [_gauss_newton(body, scan, coarse, c0, R, t, rounds[-SPLIT_ROUNDS:], floor,
                                 None, rv0=rv) for c0 in cands]
         k = int(np.argmin([f[4][-1] for f in refits]))
-        report += [{"step": step, "cost": f[4][-1], "kept": i == k,
+        report += [{"pass": n_pass, "step": step, "cost": f[4][-1], "kept": i == k,
                     "start": {n: round(c0[n], 3) for pair in SPLITS for n in pair if n in c0}}
                    for i, (c0, f) in enumerate(zip(cands, refits))]
         shape, rv, R, t, more = refits[k]
