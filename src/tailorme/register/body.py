@@ -418,8 +418,9 @@ def _limb_splits(body, scan, coarse, shape, rv, R, t, rounds, floor, log):
                 for d in (step, -step):
                     cands.append(dict(shape, **{a: float(np.clip(shape[a] + d, -1.0, 1.0)),
                                                 b: float(np.clip(shape[b] - d, -1.0, 1.0))}))
+        tables = body.local_tables(shape)   # the candidates share the phenotypes
         refits = [_gauss_newton(body, scan, coarse, c0, R, t, rounds[-SPLIT_ROUNDS:], floor,
-                                None, rv0=rv) for c0 in cands]
+                                None, rv0=rv, tables=tables) for c0 in cands]
         k = int(np.argmin([f[4][-1] for f in refits]))
         report += [{"pass": n_pass, "step": step, "cost": f[4][-1], "kept": i == k,
                     "start": {n: round(c0[n], 3) for pair in SPLITS for n in pair if n in c0}}
@@ -431,15 +432,18 @@ def _limb_splits(body, scan, coarse, shape, rv, R, t, rounds, floor, log):
     return shape, rv, R, t, history, report
 
 
-def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=None):
+def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=None,
+                  tables=None):
     """The arm grid and the Gauss-Newton rounds of :func:`fit_body` from the build ``shape``
     (its local changes included) and rigid placement (R0, t0), or from the pose ``rv0``
-    (k, 3) without the arm grid: (shape, rotation vectors (k, 3), R, t, cost per round)."""
+    (k, 3) without the arm grid: (shape, rotation vectors (k, 3), R, t, cost per round).
+    ``tables``: :meth:`PosableBody.local_tables` of ``shape``'s phenotypes, when known."""
     ids = body.fit_ids
     rv = torch.zeros(len(body.bones), 3) if rv0 is None else torch.as_tensor(rv0).float()
-    rest_v, rest_bp = body.rest(shape)
     # arms: a coarse grid over abduction x elbow flexion per side before Gauss-Newton, which
     # from the standing pose stops at about half of a bent elbow (the hand pairs with the hip)
+    if rv0 is None:
+        rest_v, rest_bp = body.rest(shape)
     for side in ("l", "r") if rv0 is None else ():
         ab, el = body.arm_axes(side)
         ia, ie = body.group_of.index(f"arm_{side}"), body.group_of.index(f"elbow_{side}")
@@ -466,7 +470,7 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=Non
     k3 = len(stiff)
     trust = np.r_[np.full(3, MAX_STEP[0]), np.full(3, MAX_STEP[1]), np.full(k3, MAX_STEP[0]),
                   np.full(n_ph, MAX_STEP[2]), np.full(2 * L, MAX_STEP[3])]
-    tables = body.local_tables(shape)
+    tables = body.local_tables(shape) if tables is None else tables
     tv = (tables[0][:, :, ids].contiguous(), tables[1])
     c = np.array([shape.get(k, 0.0) for k in body.local])   # local changes, signed
     history = []
