@@ -8,10 +8,12 @@ the fitter estimates itself), the same of the registration in the scan's pose ag
 posed truth, the residuals both ways against the scan outside E (mean / p95 mm) and
 against the noise-free surface, the detected units / up / facing against the truth, the pose
 difference removed, and the seconds per step (wall) with the process CPU seconds and the cores
-other processes kept busy (the machine is shared).
+other processes kept busy (the machine is shared). The people unlike the posable body
+(:data:`BEYOND`: shapes no Anny body has, the heaviest bodies, SPRING's and SMPL's vertex
+counts) are summarised apart, under issue 12's bar for real scans (residuals both ways).
 
 Run:  .venv/bin/python bench/register.py --json bench/results/register.json
-      [--cases a,b] [--resume] [--big] (the 300k-vertex scan) [--threads 2]
+      [--cases a,b] [--resume] [--big] (the 300k-vertex scan) [--no-beyond] [--threads 2]
 """
 
 from __future__ import annotations
@@ -65,12 +67,37 @@ CASES = {
     "smpl_count_tilt3_cm": ("female", 22, dict(topology="decimated", units="cm",
                                                tilt_deg=3.0)),
 }
+#: People unlike the posable body: Anny bodies with a shape no Anny body has (fat pads at the
+#: belly, buttocks and flanks and random bumps and dents, :func:`~tailorme.register.synthetic.
+#: beyond_field`; the truth carries it), the heaviest Anny bodies with pads and arms low, in
+#: SPRING's (12,500) and SMPL's (6,890) vertex counts: what the held-back real scans are. Their
+#: bar is issue 12's for those: residuals <= 3 mm mean outside E both ways; the vertex error
+#: is reported (where a torso's landmarks sit under fat is what the surface does not show).
+BEYOND = {
+    "beyond40_spring_y": ("female", 24, dict(topology="decimated", n_vertices=12_500,
+                                             beyond_mm=40.0)),
+    "beyond60_smpl_z_mm": ("male", 25, dict(topology="decimated", beyond_mm=60.0, up="z",
+                                            units="mm")),
+    "beyond40_points_noise1": ("female", 26, dict(topology="points", noise_mm=1.0,
+                                                  beyond_mm=40.0)),
+    "beyond25_spring_z_cm": ("male", 27, dict(topology="decimated", n_vertices=12_500,
+                                              beyond_mm=25.0, up="z", units="cm")),
+    # the heaviest Anny bodies with fat pads on top, arms low (arms and thighs touch)
+    "obese_arms12_spring_z": ("male", 28, dict(topology="decimated", n_vertices=12_500,
+                                               phenotype={"weight": 1.0}, beyond_mm=30.0,
+                                               arm_abduction_deg=12.0, up="z")),
+    "obese_arms15_smpl_mm": ("female", 29, dict(topology="decimated", phenotype={"weight": 1.0},
+                                                beyond_mm=40.0, arm_abduction_deg=15.0,
+                                                units="mm")),
+}
 #: The speed case: a raw-scanner-sized mesh (about 300k vertices).
 BIG = {"raw_300k": ("female", 30, dict(topology="subdivided", max_edge_m=0.0044,
                                        noise_mm=1.0, units="mm", up="z", floor=True,
                                        holes=("soles", "armpits")))}
 #: Issue 12's bars: vertex error outside E (mm mean), residual (mm mean), 300k seconds.
 BAR_ERROR_MM, BAR_RESIDUAL_MM, BAR_SECONDS = 5.0, 2.0, 30.0
+#: ... and for the people unlike the posable body (:data:`BEYOND`): residuals (mm mean).
+BAR_BEYOND_RESIDUAL_MM = 3.0
 
 
 def _stats(d_m) -> dict:
@@ -129,11 +156,17 @@ def run_case(template, name, sex, seed, opts) -> dict:
         "seconds": rep["seconds"], "cpu_seconds": round(b[1] - a[1], 2),
         "foreign_cores": round(foreign_cores(a, b), 2), "synthesis_seconds": round(make_s, 2),
     }
-    row["passed"] = bool(row["error_outside_e"]["mean_mm"] <= BAR_ERROR_MM
-                         and row["clean_template_to_surface_outside_e"]["mean_mm"]
-                         <= BAR_RESIDUAL_MM
-                         and row["clean_surface_to_template_outside_e"]["mean_mm"]
-                         <= BAR_RESIDUAL_MM and row["units_ok"] and row["up_ok"])
+    if name in BEYOND:  # residuals against the scan itself, as on a real scan
+        row["passed"] = bool(
+            row["residual_template_to_scan_outside_e"]["mean_mm"] <= BAR_BEYOND_RESIDUAL_MM
+            and row["residual_scan_to_template_outside_e"]["mean_mm"] <= BAR_BEYOND_RESIDUAL_MM
+            and row["units_ok"] and row["up_ok"])
+    else:
+        row["passed"] = bool(row["error_outside_e"]["mean_mm"] <= BAR_ERROR_MM
+                             and row["clean_template_to_surface_outside_e"]["mean_mm"]
+                             <= BAR_RESIDUAL_MM
+                             and row["clean_surface_to_template_outside_e"]["mean_mm"]
+                             <= BAR_RESIDUAL_MM and row["units_ok"] and row["up_ok"])
     return row
 
 
@@ -220,6 +253,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, help="write the results here (after every case)")
     ap.add_argument("--cases", help="comma-separated case names (default: all but the big one)")
+    ap.add_argument("--no-beyond", action="store_true",
+                    help="leave out the people unlike the posable body (BEYOND)")
     ap.add_argument("--big", action="store_true", help="also the 300k-vertex speed case")
     ap.add_argument("--resume", action="store_true", help="keep the cases already in --json")
     ap.add_argument("--threads", type=int, default=2, help="torch / numba threads (default 2)")
@@ -234,9 +269,10 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     os.environ.setdefault("NUMBA_NUM_THREADS", str(args.threads))
-    cases = {**CASES, **BIG}
-    names = (args.cases.split(",") if args.cases else list(CASES) + (list(BIG) if args.big
-                                                                       else []))
+    cases = {**CASES, **BEYOND, **BIG}
+    names = (args.cases.split(",") if args.cases else
+             list(CASES) + ([] if args.no_beyond else list(BEYOND))
+             + (list(BIG) if args.big else []))
     unknown = [n for n in names if n not in cases]
     if unknown:
         ap.error(f"unknown cases {unknown} (known: {', '.join(cases)})")
@@ -282,10 +318,14 @@ def main(argv=None) -> int:
             print(f"{r['case']}: FAILED {r['failed']}")
     s = _summary(rows, args)
     print(json.dumps(s["summary"], indent=1))
-    return 0 if s["summary"]["all_passed"] else 1
+    return 0 if rows and all(r["passed"] for r in rows) else 1
 
 
 def _summary(rows, args) -> dict:
+    """The summary of the synthetic cases (:data:`CASES`, :data:`BIG`) and apart from it, of
+    the people unlike the posable body (:data:`BEYOND`, under ``"beyond"``)."""
+    beyond = [r for r in rows if r["case"] in BEYOND]
+    rows = [r for r in rows if r["case"] not in BEYOND]
     good = [r for r in rows if "failed" not in r]
     steps = sorted({k for r in good for k in r["seconds"]})
     big = [r for r in good if r["case"] in BIG]
@@ -317,7 +357,21 @@ def _summary(rows, args) -> dict:
         summ["big"] = {"case": big[0]["case"], "points": big[0]["input_points"],
                        "seconds": big[0]["seconds"], "cpu_seconds": big[0]["cpu_seconds"],
                        "foreign_cores": big[0]["foreign_cores"]}
-    return {"summary": summ, "cases": rows, **({"notes": args.note} if args.note else {})}
+    if beyond:
+        ok = [r for r in beyond if "failed" not in r]
+        summ["beyond"] = {
+            "cases": len(beyond), "passed": sum(r["passed"] for r in beyond),
+            "bar_residual_mm": BAR_BEYOND_RESIDUAL_MM,
+            **{f"residual_{k}_outside_e_mean_mm": {
+                "mean": _m([r[f"residual_{k}_outside_e"]["mean_mm"] for r in ok]),
+                "worst": _x([r[f"residual_{k}_outside_e"]["mean_mm"] for r in ok])}
+               for k in ("template_to_scan", "scan_to_template")},
+            **{f"{k}_outside_e_mean_mm": {"mean": _m([r[f"{k}_outside_e"]["mean_mm"] for r in ok]),
+                                          "worst": _x([r[f"{k}_outside_e"]["mean_mm"] for r in ok])}
+               for k in ("error", "error_placed", "error_posed")},
+            "seconds_total_mean": _m([r["seconds"]["total"] for r in ok])}
+    return {"summary": summ, "cases": rows + beyond,
+            **({"notes": args.note} if args.note else {})}
 
 
 def _m(x):

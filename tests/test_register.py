@@ -225,6 +225,67 @@ def test_bench_cases_meet_the_residual_bar(template, case):
     assert row["error_posed_outside_e"]["mean_mm"] <= 10.0
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["beyond60_smpl_z_mm", "obese_arms15_smpl_mm"])
+def test_bodies_unlike_the_posable_body_meet_the_real_scan_bar(template, case):
+    """Issue 12's bar for the held-back real scans (residuals <= 3 mm mean outside E both
+    ways) on the bench's people unlike Anny: fat pads of 60 mm, the heaviest body."""
+    sys.path.insert(0, str(Path(__file__).parents[1] / "bench"))
+    import register as bench
+
+    sex, seed, opts = bench.BEYOND[case]
+    row = bench.run_case(template, case, sex, seed, opts)
+    assert row["passed"], row
+    assert row["residual_scan_to_template_outside_e"]["mean_mm"] <= 1.5
+    assert row["clean_surface_to_template_outside_e"]["mean_mm"] <= 1.5
+
+
+def test_scan_surface_pulls_over_bulges_not_over_holes():
+    """A vertex farther than HOLE_NEAR from the scan is over a hole when the closest scan
+    point is off its normal (the hole's rim), and pulled when it lies along it (a bulge the
+    body lacks); a cloud of the same surface decides alike."""
+    from meshes import icosphere
+
+    from tailorme.mesh.geometry import vertex_normals
+    from tailorme.register.registration import BULGE_FAR, HOLE_NEAR, ScanSurface
+
+    V, F = icosphere(4, radius=0.2)
+    bump = 0.04 * np.exp(-0.5 * np.sum((V - [0.2, 0, 0]) ** 2, axis=1) / 0.08 ** 2)
+    S = V * (1 + bump / 0.2)[:, None]
+    keep = ~(S[F][:, :, 2] > 0.15).any(1)              # a hole: the cap above z = 0.15
+    Fs = F[keep]
+    top, side = int(np.argmax(V[:, 2])), int(np.argmax(V[:, 0]))
+    for surface in (ScanSurface(S, Fs, vertex_normals(S, Fs)),
+                    ScanSurface(S[np.unique(Fs)], np.zeros((0, 3), int),
+                                vertex_normals(S, Fs)[np.unique(Fs)])):
+        d = surface.distance(V)
+        assert d[side] > HOLE_NEAR and d[side] < BULGE_FAR and d[top] > HOLE_NEAR
+        w = surface.covers(V, F)
+        assert w[side] and not w[top]
+        assert w[d < HOLE_NEAR].all()
+        # over the hole nothing is pulled; over the bump everything is
+        assert not w[V[:, 2] > 0.19].any()
+        assert w[bump > 0.02].all()
+
+
+def test_beyond_field_leaves_e_and_carries_into_the_truth(template):
+    """Synthetic bodies beyond Anny's space: the truth moves by the field outside E (a belly
+    pad of about the amplitude, in front), E stays, and the scan carries the same shape."""
+    a = synthetic_scan(template, "female", 106, topology="anny", up="y", yaw_deg=0.0,
+                       beyond_mm=40.0)
+    b = synthetic_scan(template, "female", 106, topology="anny", up="y", yaw_deg=0.0)
+    d = np.linalg.norm(a.truth - b.truth, axis=1)
+    out = ~template.excluded_mask
+    assert d[template.head].max() < 1e-3 and d[template.hands].max() < 2e-3
+    assert 0.03 < d[out].max() < 0.06
+    front = a.truth[np.argmax(d)] - a.truth[out].mean(0)
+    assert front[2] > 0.05                      # the belly: in front of the body's centre
+    assert a.info["beyond_mm"] == 40.0
+    # the scan itself (Anny's mesh, the same frame) moved as much as the truth did
+    moved = np.linalg.norm(a.vertices - b.vertices, axis=1)
+    assert abs(moved.max() - d[out].max()) < 0.01
+
+
 def test_posable_body_soles_are_both_feet_facing_down(template):
     """The points a floor holds flat (heels and balls of both feet): at the bottom of the rest
     body, facing down, on both sides, and a small share of the fit's points."""

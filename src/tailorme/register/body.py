@@ -43,7 +43,8 @@ from .losses import ScanPoints, chamfer, floor_centre, normal_equations, rigid_i
 
 #: Joint group -> Anny bones whose rotation the fit adjusts (both sides where named .L/.R).
 JOINTS = {
-    "spine": ("spine05", "spine04", "spine03", "spine02", "spine01"), "neck": ("neck01",), "head": ("head",),
+    "spine": ("spine05", "spine04", "spine03", "spine02", "spine01"), "neck": ("neck01",),
+    "head": ("head",),
     "shoulder_l": ("clavicle.L",), "arm_l": ("upperarm01.L",), "forearm_twist_l": ("lowerarm02.L",),
     "elbow_l": ("lowerarm01.L",), "wrist_l": ("wrist.L",),
     "shoulder_r": ("clavicle.R",), "arm_r": ("upperarm01.R",), "forearm_twist_r": ("lowerarm02.R",),
@@ -122,8 +123,8 @@ def rotvec_matrix(rv: torch.Tensor) -> torch.Tensor:
 class BodyFit:
     """A fitted posable body.
 
-    ``shape`` (:attr:`PosableBody.params` name -> value); ``rotvecs`` (k, 3) world rotation vectors of
-    :attr:`PosableBody.bones` (rad, Anny frame); ``rotation`` (3, 3), ``translation`` (3,):
+    ``shape`` (:attr:`PosableBody.params` name -> value); ``rotvecs`` (k, 3) world rotation
+    vectors of :attr:`PosableBody.bones` (rad, Anny frame); ``rotation`` (3, 3), ``translation`` (3,):
     canonical = anny_to_template(anny) @ rotation.T + translation; ``vertices`` (13718, 3)
     the fitted body, ``standing`` (13718, 3) the same body in the standing pose, both in
     Anny's frame at Anny's place; ``pose`` / ``standing_pose`` (1, 104, 4, 4) Anny deltas

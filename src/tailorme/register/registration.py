@@ -67,6 +67,15 @@ FACING_SURE = 0.25
 #: Template vertices on the fitted body farther than this from the scan are over a hole: the
 #: non-rigid ICP does not pull them (m).
 HOLE_NEAR = 0.015
+#: ... unless the scan's closest point lies along the scan's normal there (|cos| above
+#: BULGE_COS) and roughly along the vertex's (above BODY_COS), within BULGE_FAR (m): then the
+#: scan bulges out of (or dents into) the body where the body model has no such shape (fat
+#: pads, real people's soft tissue), and the vertex is pulled. Over a hole the closest point
+#: is the hole's rim, off both normals. Bench (``bench/register.py``), template vertices
+#: outside E farther than HOLE_NEAR: over the fat pads of ``beyond60_smpl_z_mm`` 918 of
+#: 1041 pulled (718 with the vertex normal alone at 0.9), over the holes of five cases 7 of
+#: 1089 (18).
+BULGE_COS, BODY_COS, BULGE_FAR = 0.9, 0.8, 0.08
 #: Template vertices farther than this from the scan count as over a hole in the residuals.
 HOLE_DISTANCE = 0.02
 
@@ -110,7 +119,7 @@ def _read(source, name: str) -> tuple[np.ndarray, np.ndarray, str]:
     return np.asarray(source, dtype=np.float64), np.zeros((0, 3), np.int64), name
 
 
-class _Target:
+class ScanSurface:
     """The scan surface for the non-rigid ICP and the residuals: its triangles, or for a
     point cloud each point as a degenerate triangle (the closest point is then the point, and
     distances are measured along the point's normal)."""
@@ -127,11 +136,29 @@ class _Target:
             self.normals = orient_normals(fn, normals[faces].sum(1))
         self.near = NearestFaces(points, self.faces)
 
+    def covers(self, x: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """(n,) bool per vertex of the mesh (x (n, 3), faces): the scan has surface for it,
+        within :data:`HOLE_NEAR`, or along the normals within :data:`BULGE_FAR` (a bulge or
+        a dent of the scan where the body model lacks the shape); else it is over a hole,
+        whose closest scan point is the hole's rim, off the normals."""
+        f, c, d = self._closest(x)
+        off = c - x
+        length = np.maximum(np.linalg.norm(off, axis=1), 1e-12)
+        along_scan = np.abs(np.einsum("ij,ij->i", self.normals[f], off)) / length
+        along_body = np.abs(np.einsum("ij,ij->i", vertex_normals(x, faces, weighting="area"),
+                                      off)) / length
+        return (d < HOLE_NEAR) | ((along_scan > BULGE_COS) & (along_body > BODY_COS)
+                                  & (d < BULGE_FAR))
+
     def distance(self, x: np.ndarray) -> np.ndarray:
+        """(n,) distance of points x (n, 3) to the scan (m)."""
+        return self._closest(x)[2]
+
+    def _closest(self, x):
         f, _, c, d = self.near.closest(x)
         if self.is_cloud:
-            return np.abs(np.einsum("ij,ij->i", x - c, self.normals[f]))
-        return d
+            d = np.abs(np.einsum("ij,ij->i", x - c, self.normals[f]))
+        return f, c, d
 
 
 def _e_parts(template: Template, M: np.ndarray) -> dict[str, np.ndarray]:
@@ -186,7 +213,8 @@ def register_scan(source, template: Template, sex: str, *, name: str = "scan", s
     cover = Xb[body.cover]
     d_scan, j_scan = cKDTree(cover).query(prep.points)
     d_body = cKDTree(prep.points).query(cover)[0]
-    share_scan, share_body = float((d_scan < HUMAN_NEAR).mean()), float((d_body < HUMAN_NEAR).mean())
+    share_scan = float((d_scan < HUMAN_NEAR).mean())
+    share_body = float((d_body < HUMAN_NEAR).mean())
     if min(share_scan, share_body) < HUMAN_SHARE:
         raise InvalidInputError(
             f"{name}: does not look like one whole human body: the fitted body model covers "
@@ -194,7 +222,7 @@ def register_scan(source, template: Template, sex: str, *, name: str = "scan", s
             f"body within {HUMAN_NEAR * 1000:.0f} mm (a fragment, clutter or not a person?)")
     normals = prep.normals if prep.oriented else orient_normals(
         prep.normals, Nb[body.cover][j_scan])
-    target = _Target(prep.points, prep.faces, normals)
+    target = ScanSurface(prep.points, prep.faces, normals)
 
     # the template on the fitted body, and which parts of E follow the scan
     corr = body.corr
@@ -205,7 +233,7 @@ def register_scan(source, template: Template, sex: str, *, name: str = "scan", s
     parts, e_report = _e_parts(template, M), {}
     # over the scan's holes the template keeps the body's surface: its vertices with no scan
     # near would otherwise be dragged onto the holes' rims (the soles up the feet)
-    w_fwd = (d_m < HOLE_NEAR).astype(np.float64)
+    w_fwd = target.covers(M, template.skin_faces).astype(np.float64)
     for part, ids in parts.items():
         share = float(near[ids].mean())
         follow = share >= E_COVERAGE

@@ -44,10 +44,13 @@ class SyntheticScan:
     info: dict = field(default_factory=dict)
 
 
-def body_parameters(template: Template, sex: str, seed: int):
+def body_parameters(template: Template, sex: str, seed: int, phenotype: dict | None = None,
+                    arm_abduction_deg: float | None = None):
     """(phenotypes, local changes (Anny labels), pose angles in degrees) of synthetic body
     ``seed``: the population's distributions, from a stream the population never uses, with
-    the arms and elbows moved further (:data:`ARM_ABDUCTION`, :data:`ELBOW_FLEXION`)."""
+    the arms and elbows moved further (:data:`ARM_ABDUCTION`, :data:`ELBOW_FLEXION`).
+    ``phenotype`` overrides Anny phenotypes (e.g. ``{"weight": 1.0}``: the heaviest);
+    ``arm_abduction_deg`` sets both arms' abduction (frontal plane, degrees from hanging)."""
     from ..population.anny import PopulationConfig, anny_local_changes, sample_parameters
     from ..population.correspondence import anny_model
     from ..population.pose import draw_pose, pose_rig
@@ -56,12 +59,14 @@ def body_parameters(template: Template, sex: str, seed: int):
     both = {**p["skeletal"], **p["soft"]}
     model = anny_model(local_changes="default")
     phen = {k: float(both[k][0]) for k in model.phenotype_labels if k in both}
+    phen.update({k: float(v) for k, v in (phenotype or {}).items()})
     local = {k: float(v[0]) for k, v in anny_local_changes(
         {k: v for k, v in both.items() if k not in phen and k != "age_years"}).items()}
     rng = np.random.default_rng([SEED_BASE, int(seed)])
     angles = draw_pose(rng)
     rig = pose_rig(template, sex, model)
     target = rng.uniform(*ARM_ABDUCTION)
+    target = target if arm_abduction_deg is None else float(arm_abduction_deg)
     for s, side in (("L", "l"), ("R", "r")):
         ua = rig.heads[rig.index[f"lowerarm01.{s}"]] - rig.heads[rig.index[f"upperarm01.{s}"]]
         now = np.degrees(np.arctan2(abs(ua[0]), -ua[2]))
@@ -70,7 +75,44 @@ def body_parameters(template: Template, sex: str, seed: int):
     return phen, local, angles
 
 
-def _body_mesh(model, phen, local, pose):
+#: Bones whose vertices the shape beyond Anny's leaves alone (head, neck, hands, feet: E).
+_BEYOND_MASK = ("head", "eye", "neck", "wrist", "finger", "metacarpal", "foot", "toe")
+
+
+def beyond_field(model, stand: np.ndarray, amplitude_m: float, seed: int) -> np.ndarray:
+    """A normal displacement (13718,) (m) of Anny's vertices that no Anny body has: fat pads
+    at the belly (``amplitude_m``), buttocks and flanks, and eight random bumps and dents,
+    Gaussian in the standing body's distance (``stand`` (13718, 3), Anny frame), faded out
+    where the head, neck, hands and feet drive the skin (E). Real people's bodies leave
+    Anny's space this way (fat distribution, muscle definition); the registration must follow
+    them with its non-rigid step."""
+    rng = np.random.default_rng([SEED_BASE, int(seed), 2])
+    W = model.vertex_bone_weights.double().numpy()
+    idx = model.vertex_bone_indices.long().numpy()
+    masked = np.array([lb.startswith(_BEYOND_MASK) for lb in model.bone_labels])
+    keep = 1.0 - (W * masked[idx]).sum(1)
+    z = stand[:, 2] - stand[:, 2].min()
+    h = z.max()
+    torso = np.abs(stand[:, 0] - np.median(stand[:, 0])) < 0.12
+
+    def extreme(frac, score):
+        band = torso & (np.abs(z - frac * h) < 0.02)
+        return stand[np.flatnonzero(band)[np.argmax(score[band])]]
+
+    pads = [(extreme(0.56, -stand[:, 1]), 1.0, 0.11),          # belly (Anny faces -y)
+            (extreme(0.49, stand[:, 1]), 0.6, 0.09),            # buttocks
+            (extreme(0.60, stand[:, 0]), 0.5, 0.07),            # flanks
+            (extreme(0.60, -stand[:, 0]), 0.5, 0.07)]
+    free = np.flatnonzero(keep > 0.99)
+    for i in rng.choice(free, 8, replace=False):
+        pads.append((stand[i], rng.normal(0.0, 0.3), rng.uniform(0.04, 0.08)))
+    amp = np.zeros(len(stand))
+    for c, a, sig in pads:
+        amp += a * np.exp(-0.5 * np.sum((stand - c) ** 2, axis=1) / sig ** 2)
+    return amplitude_m * amp * keep
+
+
+def _body_mesh(model, phen, local, pose, beyond=None):
     import torch
 
     from ..population.correspondence import posed
@@ -82,6 +124,10 @@ def _body_mesh(model, phen, local, pose):
         out = posed(model, phen, pose, local, batch=1, outputs=True)
     V = out["vertices"][0].double().numpy()
     F = model.faces.cpu().numpy().astype(np.int64)
+    if beyond is not None:  # along the normals of this pose: the same shape in every pose
+        from ..mesh.geometry import vertex_normals
+
+        V = V + beyond[:, None] * vertex_normals(V, F, weighting="area")
     _, comp = connected_components(adjacency(F, len(V)), directed=False)
     body = np.bincount(comp).argmax()  # the skin, without eyes, teeth and tongue
     keep = np.flatnonzero(comp == body)
@@ -126,15 +172,21 @@ def synthetic_scan(template: Template, sex: str, seed: int, *, topology: str = "
                    n_points: int = 60_000, noise_mm: float = 0.0,
                    holes: tuple[str, ...] = (), floor: bool = False, clutter: bool = False,
                    units: str = "m", up: str = "y", yaw_deg: float | None = None,
-                   tilt_deg: float = 0.0, max_edge_m: float = 0.008) -> SyntheticScan:
+                   tilt_deg: float = 0.0, max_edge_m: float = 0.008, n_vertices: int = 6890,
+                   beyond_mm: float = 0.0, phenotype: dict | None = None,
+                   arm_abduction_deg: float | None = None) -> SyntheticScan:
     """One synthetic scan (see the module docstring).
 
-    topology: ``anny`` (13.7k-vertex skin), ``decimated`` (6,890 vertices, SMPL's count),
+    topology: ``anny`` (13.7k-vertex skin), ``decimated`` (``n_vertices``: 6,890 is SMPL's
+        count, 12,500 SPRING's),
         ``subdivided`` (edges split to ``max_edge_m``), ``points`` (``n_points`` surface samples)
     noise_mm: sd of Gaussian noise per coordinate (mm); holes: any of ``soles``, ``armpits``,
         ``crown``; floor / clutter: a 1.4 m floor square under the feet, a 0.3 m box beside
     units: m / cm / mm; up: ``y`` (facing +z) or ``z`` (facing -y, Anny's frame); yaw_deg
         about the up axis (None: random); tilt_deg about a random horizontal axis.
+    beyond_mm: the amplitude of :func:`beyond_field` (a body outside Anny's space; the truth
+        carries the same field).
+    phenotype, arm_abduction_deg: as :func:`body_parameters`.
     """
     import torch
 
@@ -144,18 +196,21 @@ def synthetic_scan(template: Template, sex: str, seed: int, *, topology: str = "
     from ..mesh.decimate import decimate
 
     rng = np.random.default_rng([SEED_BASE, int(seed), 1])
-    phen, local, angles = body_parameters(template, sex, seed)
+    phen, local, angles = body_parameters(template, sex, seed, phenotype, arm_abduction_deg)
     model = anny_model(local_changes="default")
     corr = correspondence(template, sex)
     pose = torch.from_numpy(pose_rig(template, sex, model).pose(
         {k: np.array([v]) for k, v in angles.items()}, 1).astype(np.float32))
-    full, V, F, heads = _body_mesh(model, phen, local, pose)
     stand = _body_mesh(model, phen, local, corr.pose_tensor(1))[0]
+    beyond = beyond_field(model, stand, beyond_mm * 1e-3, seed) if beyond_mm else None
+    full, V, F, heads = _body_mesh(model, phen, local, pose, beyond)
+    if beyond is not None:
+        stand = _body_mesh(model, phen, local, corr.pose_tensor(1), beyond)[0]
     truth = to_template(corr, stand, placement=True)
     truth_posed = template_to_anny(to_template(corr, full, placement=False))
     clean = _sample_surface(V, F, 40_000, rng)
     if topology == "decimated":
-        lv = decimate(V, F, 6890)
+        lv = decimate(V, F, int(n_vertices))
         V, F = V[lv.keep], lv.faces
     elif topology == "subdivided":
         import trimesh.remesh
@@ -210,7 +265,8 @@ def synthetic_scan(template: Template, sex: str, seed: int, *, topology: str = "
         return (x @ R.T + t) * k
 
     info = {"seed": int(seed), "sex": sex, "topology": topology, "noise_mm": noise_mm,
-            "holes": list(holes), "floor": floor, "clutter": clutter, "units": units,
+            "holes": list(holes), "floor": floor, "beyond_mm": float(beyond_mm),
+            "clutter": clutter, "units": units,
             "up": up, "yaw_deg": float(yaw), "tilt_deg": float(tilt_deg),
             "phenotype": phen, "local_changes": local, "pose_deg": angles,
             "points": int(len(V)), "faces": int(len(F)),

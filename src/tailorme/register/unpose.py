@@ -17,6 +17,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 import torch
 
 from ..core.align import align_skin
@@ -80,8 +81,9 @@ def standing_map(body: PosableBody, fit: BodyFit) -> StandingMap:
 def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
                      steps: int = POSE_STEPS) -> BodyFit:
     """Fit the posable body (rigid placement, the pose of :data:`~.body.JOINTS`, the
-    phenotypes and local changes, each with its prior) to a skin (23752, 3) in template topology, metres, +y up: least squares on
-    one template vertex per :data:`POSE_VOXEL` through the known template <-> Anny
+    phenotypes and local changes, each with its prior) to a skin (23752, 3) in template
+    topology, metres, +y up: least squares on one template vertex per :data:`POSE_VOXEL`
+    through the known template <-> Anny
     correspondence (each vertex a fixed barycentric point of an Anny triangle, its normal
     offset taken off the target). At most ``steps`` Gauss-Newton steps, fewer once a step
     gains less than :data:`POSE_TOL`. -> :class:`~.body.BodyFit` (canonical frame: the skin's)."""
@@ -96,13 +98,20 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
     tri = body.faces[corr.face_ids[sub]]                             # (s, 3) Anny vertices
     ids, loc = np.unique(tri, return_inverse=True)
     loc = loc.reshape(tri.shape)
-    bary = corr.barycentrics[sub]
+    # each target point a fixed barycentric blend of 3 of the Anny vertices ``ids``: one
+    # sparse (s, len(ids)) product for the points and for every Jacobian column at once
+    Bm = sp.csr_matrix((corr.barycentrics[sub].ravel(), (np.repeat(np.arange(len(sub)), 3),
+                                                         loc.ravel())), shape=(len(sub), len(ids)))
     shape = {k: 0.0 for k in body.params}
     shape.update({k: float(v) for k, v in corr.phenotype.items() if k in body.params})
     rv = torch.zeros(len(body.bones), 3)
 
-    def points(V):  # (..., len(ids), 3) Anny vertices -> (..., s, 3) template points
-        return np.einsum("sk,...skj->...sj", bary, V[..., loc, :])
+    def points(V):  # ((P,) len(ids), 3) Anny vertices -> ((P,) s, 3) template points
+        if V.ndim == 2:
+            return Bm @ V
+        P = len(V)
+        flat = Bm @ V.transpose(1, 0, 2).reshape(len(ids), -1)             # (s, P * 3)
+        return flat.reshape(-1, P, 3).transpose(1, 0, 2)
 
     # start: Procrustes of the reference body onto the skin
     v0 = body.rest(shape)[0][ids]
