@@ -25,7 +25,7 @@ from ..core.template import Template
 from ..mesh.geometry import vertex_normals
 from ..population.correspondence import (anny_to_template, placement_map, template_to_anny,
                                          to_template)
-from .body import (LOCAL_PRIOR, MAX_STEP, PHEN_PRIOR, PHENOTYPES, POSE_PRIOR, BodyFit, PosableBody,
+from .body import (LOCAL_PRIOR, PHEN_PRIOR, PHENOTYPES, POSE_PRIOR, BodyFit, PosableBody,
                    group_angles_deg, posable_body, rotvec_matrix, unpose_matrices)
 from .losses import skew
 
@@ -35,6 +35,13 @@ POSE_STEPS = 10
 POSE_TOL = 5e-5
 #: Template vertices the pose fit uses: one per this voxel edge (m).
 POSE_VOXEL = 0.02
+#: Largest change per step (rotation rad, translation m, phenotype, local change): the
+#: registration's :data:`~.body.MAX_STEP` with 2.5x / 2x the shape steps. The known
+#: correspondence makes the shape nearly linear here, and from the reference body the
+#: registration's steps crept 4-5 mm a step (4 female test skins: 7-9 steps, 1.5-2.1 s);
+#: these take 5 (about 1.0 s) to the same mean distance (within 0.01 mm) and standing skin
+#: (within 0.14 mm).
+POSE_MAX_STEP = (0.12, 0.03, 0.2, 0.3)
 
 
 @dataclass(frozen=True)
@@ -129,8 +136,9 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
                         + [LOCAL_PRIOR / body.params[k].sd ** 2 for k in body.local])
     lo = np.array([body.params[k].bounds[0] for k in names])
     hi = np.array([body.params[k].bounds[1] for k in names])
-    trust = np.r_[np.full(3, MAX_STEP[0]), np.full(3, MAX_STEP[1]), np.full(k3, MAX_STEP[0]),
-                  np.full(len(PHENOTYPES), MAX_STEP[2]), np.full(len(body.local), MAX_STEP[3])]
+    ms = POSE_MAX_STEP
+    trust = np.r_[np.full(3, ms[0]), np.full(3, ms[1]), np.full(k3, ms[0]),
+                  np.full(len(PHENOTYPES), ms[2]), np.full(len(body.local), ms[3])]
     ref = np.array([shape[k] for k in names])
     # local changes: Anny blends one target per side, so each is linear on either side
     lt_v, lt_p = body.local_tables(shape)
