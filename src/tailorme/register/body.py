@@ -72,10 +72,12 @@ ROUNDS = ((0.10, 3, False), (0.05, 3, False), (0.02, 3, True), (0.01, 2, True),
 #: slides along itself: where the knee or elbow sits is what Gauss-Newton does not move on
 #: its own. Passes 0.6 / 0.3 / 0.15 against 0.6 then two own refits, 7 of the bench's
 #: cases: 7.3 against 7.8 mm mean vertex error; two own refits after them: 3.7 -> 3.1 mm over
-#: all 23 (``bench/README.md``; the fit is still converging there).
+#: all 23. The fit is still converging there (each own refit is 4 Gauss-Newton iterations at
+#: the finest scales): on 6 of the cases above 3 mm, 2, 4 and 6 own refits gave 4.8, 4.2 and
+#: 4.0 mm mean, and the cost flattens after about 8 (``bench/README.md``).
 SPLITS = (("measure-upperleg-height-incr", "measure-lowerleg-height-incr"),
           ("measure-upperarm-length-incr", "measure-lowerarm-length-incr"))
-SPLIT_STEPS, SPLIT_ROUNDS = (0.6, 0.3, 0.15, 0.0, 0.0), 2
+SPLIT_STEPS, SPLIT_ROUNDS = (0.6, 0.3, 0.15) + (0.0,) * 8, 2
 #: Scan points (at most, about) of the grids over facing, build and arm pose.
 GRID_POINTS = 4000
 #: Values of weight, muscle and proportions tried (all combinations) before the fit.
