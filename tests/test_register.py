@@ -260,7 +260,8 @@ def test_scan_surface_pulls_over_bulges_not_over_holes():
                                 vertex_normals(S, Fs)[np.unique(Fs)])):
         d = surface.distance(V)
         assert d[side] > HOLE_NEAR and d[side] < BULGE_FAR and d[top] > HOLE_NEAR
-        w = surface.covers(V, F)
+        w, d2 = surface.covers(V, F)
+        assert np.array_equal(d, d2)
         assert w[side] and not w[top]
         assert w[d < HOLE_NEAR].all()
         # over the hole nothing is pulled; over the bump everything is

@@ -126,12 +126,12 @@ class BodyFit:
     """A fitted posable body.
 
     ``shape`` (:attr:`PosableBody.params` name -> value); ``rotvecs`` (k, 3) world rotation
-    vectors of :attr:`PosableBody.bones` (rad, Anny frame); ``rotation`` (3, 3), ``translation`` (3,):
-    canonical = anny_to_template(anny) @ rotation.T + translation; ``vertices`` (13718, 3)
-    the fitted body, ``standing`` (13718, 3) the same body in the standing pose, both in
-    Anny's frame at Anny's place; ``pose`` / ``standing_pose`` (1, 104, 4, 4) Anny deltas
-    and ``transforms`` / ``standing_transforms`` (104, 4, 4) their skinning transforms;
-    ``report`` (JSON-ready)."""
+    vectors of :attr:`PosableBody.bones` (rad, Anny frame); ``rotation`` (3, 3),
+    ``translation`` (3,): canonical = anny_to_template(anny) @ rotation.T + translation;
+    ``vertices`` (13718, 3) the fitted body, ``standing`` (13718, 3) the same body in the
+    standing pose, both in Anny's frame at Anny's place; ``pose`` / ``standing_pose``
+    (1, 104, 4, 4) Anny deltas and ``transforms`` / ``standing_transforms`` (104, 4, 4) their
+    skinning transforms; ``report`` (JSON-ready)."""
 
     shape: dict
     rotvecs: np.ndarray

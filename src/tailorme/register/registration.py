@@ -136,11 +136,12 @@ class ScanSurface:
             self.normals = orient_normals(fn, normals[faces].sum(1))
         self.near = NearestFaces(points, self.faces)
 
-    def covers(self, x: np.ndarray, faces: np.ndarray) -> np.ndarray:
-        """(n,) bool per vertex of the mesh (x (n, 3), faces): the scan has surface for it,
-        within :data:`HOLE_NEAR`, or along the normals within :data:`BULGE_FAR` (a bulge or
-        a dent of the scan where the body model lacks the shape); else it is over a hole,
-        whose closest scan point is the hole's rim, off the normals."""
+    def covers(self, x: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((n,) bool, (n,) distance m) per vertex of the mesh (x (n, 3), faces): whether the
+        scan has surface for it, within :data:`HOLE_NEAR`, or along the normals within
+        :data:`BULGE_FAR` (a bulge or a dent of the scan where the body model lacks the
+        shape); else it is over a hole, whose closest scan point is the hole's rim, off the
+        normals. The distance is :meth:`distance`'s."""
         f, c, d = self._closest(x)
         off = c - x
         length = np.maximum(np.linalg.norm(off, axis=1), 1e-12)
@@ -148,7 +149,7 @@ class ScanSurface:
         along_body = np.abs(np.einsum("ij,ij->i", vertex_normals(x, faces, weighting="area"),
                                       off)) / length
         return (d < HOLE_NEAR) | ((along_scan > BULGE_COS) & (along_body > BODY_COS)
-                                  & (d < BULGE_FAR))
+                                  & (d < BULGE_FAR)), d
 
     def distance(self, x: np.ndarray) -> np.ndarray:
         """(n,) distance of points x (n, 3) to the scan (m)."""
@@ -228,12 +229,12 @@ def register_scan(source, template: Template, sex: str, *, name: str = "scan", s
     corr = body.corr
     R, t = fit.rotation, fit.translation
     M = to_template(corr, fit.vertices, placement=False) @ R.T + t
-    d_m = target.distance(M)
+    covered, d_m = target.covers(M, template.skin_faces)
     near = d_m < E_NEAR
     parts, e_report = _e_parts(template, M), {}
     # over the scan's holes the template keeps the body's surface: its vertices with no scan
     # near would otherwise be dragged onto the holes' rims (the soles up the feet)
-    w_fwd = target.covers(M, template.skin_faces).astype(np.float64)
+    w_fwd = covered.astype(np.float64)
     for part, ids in parts.items():
         share = float(near[ids].mean())
         follow = share >= E_COVERAGE
