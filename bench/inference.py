@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import re
 import sys
 import time
 import warnings
@@ -151,6 +152,9 @@ def main(argv=None) -> int:
     p.add_argument("--pose", default="standing", choices=("standing", "keep"),
                    help="--pose of the tailorme fit runs (keep: no Anny needed)")
     a = p.parse_args(argv)
+    bad = [x for x in filter(None, a.tradeoff.split(",")) if not re.fullmatch(r"\d+[xX]\d+", x)]
+    if bad:  # before the model loads and the scans are fitted
+        p.error(f"--tradeoff: {bad} are not PASSESxSTEPS (e.g. 6x10,3x5)")
     load0 = os.getloadavg()[0]  # before this run's own load: how idle the machine was
     if a.threads:
         torch.set_num_threads(a.threads)
