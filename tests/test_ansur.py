@@ -236,5 +236,12 @@ def test_recipes_by_name(real_male, template, corr_cache):
     assert v1.sampling == "open-v1" and "sampling" not in v1.recipe(template)
     assert PopulationConfig.from_recipe(v1.recipe(template), template) == v1
     assert not any(k.startswith("pose_") for k in sample_parameters(v1)["skeletal"])
+    # real-v2-standing: real-v2's people, subject for subject, without their poses
+    st = sample_parameters(PopulationConfig(sex="male", n=2, seed=4, sampling="real-v2-standing"))
+    posed = {k for k in p["skeletal"] if k.startswith("pose_")}
+    assert posed and set(st["skeletal"]) == set(p["skeletal"]) - posed
+    for part in ("skeletal", "soft"):
+        for k, v in st[part].items():
+            assert np.array_equal(v, p[part][k]), k
     with pytest.raises(ValueError, match="unknown sampling"):
         sample_parameters(PopulationConfig(sex="male", n=2, sampling="real-v9"))

@@ -352,6 +352,27 @@ def test_train_cli_killed_by_sigkill_resumes_to_the_same_weights(pop, template, 
     assert [(r["kind"], r["step"]) for r in rows[0]] == [(r["kind"], r["step"]) for r in rows[1]]
 
 
+def test_train_cli_on_the_union_of_two_populations(pop, template, tmp_path):
+    """``train --population A --population B``: one run on both (a wider population beside a
+    model's own when fine-tuning); every subject of both named once, splits kept."""
+    pop.save(tmp_path / "a", template)
+    Population("female", tuple(Subject(s.id, s.sex, s.layers.scaled(1.04), {}, s.split)
+                               for s in pop)).save(tmp_path / "b", template)
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "tailorme", "train", "--population",
+                        str(tmp_path / "a"), "--population", str(tmp_path / "b"), "--sex",
+                        "female", "--epochs", "1", "--steps-per-epoch", "1", "--quads", "1",
+                        "--out", str(out), "--quiet"], capture_output=True, text=True,
+                       timeout=240, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    prov = C.load_checkpoint(out / "model.safetensors", template).provenance
+    assert prov["population"]["source"] == "a+b"
+    assert prov["population"]["counts"] == {k: 2 * len(pop.split(k)) for k in ("train", "val", "test")}
+    assert prov["n_train"] == 2 * len(pop.split("train"))
+    assert sorted(prov["population"]["measurements"]["train"]) == sorted(
+        f"{i}-{s.id}" for i in (0, 1) for s in pop.split("train"))
+
+
 def test_ship_cli(pop, template, tmp_path):
     """``tailorme ship``: the checkpoint plus the latent Gaussian of its training subjects and
     the embedded evaluation; provenance (population record) carried over; a bad --eval-json

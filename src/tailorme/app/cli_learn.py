@@ -69,8 +69,10 @@ def population_build(
         batch: int = typer.Option(32, "--batch", help="bodies per Anny batch (part of the "
                                   "recipe: it fixes the bits of the result)"),
         recipe: str = typer.Option("open-v1", "--recipe", help="sampling recipe: open-v1 "
-                                   "(Anny's own distributions) or real-v2 (calibrated to "
-                                   "ANSUR II adults, tails, shape variety, standing poses)")):
+                                   "(Anny's own distributions), real-v2 (calibrated to "
+                                   "ANSUR II adults, tails, shape variety, standing poses) "
+                                   "or real-v2-standing (real-v2's people in the template's "
+                                   "pose)")):
     """Generate an open population of skeleton/skin pairs from the Anny body model.
 
     Subjects are written as they are made; a killed build rerun with the same arguments
@@ -146,8 +148,9 @@ def _print_stats(stats: dict) -> None:
 
 
 def train_cmd(
-        population: Path = typer.Option(..., "--population", help="population folder "
-                                        "(population.json + <id>_skin/_wrap meshes)"),
+        population: list[Path] = typer.Option(
+            ..., "--population", metavar="<path>", help="population folder (population.json "
+            "+ <id>_skin/_wrap meshes); repeated: trained on their union"),
         sex: Sex = REQUIRED_SEX,
         out: Path = typer.Option(..., "--out", help="run folder (resumed if it holds a state)"),
         epochs: Optional[int] = typer.Option(None, "--epochs", help="default: the paper's"),
@@ -178,7 +181,7 @@ def train_cmd(
     """Train a TailorMe model (resumable; under torchrun one process per rank, DDP)."""
     from ..core.template import load_template
     from ..learn.train import TrainConfig, train
-    from ..population.subjects import load_folder
+    from ..population.subjects import combine, load_folder
 
     cfg = TrainConfig(sex=sex.value, epochs=epochs, lr=lr, beta=beta, lam=lam,
                       quads_per_batch=quads, steps_per_epoch=steps_per_epoch,
@@ -192,11 +195,15 @@ def train_cmd(
     main = int(os.environ.get("RANK", "0")) == 0
     try:
         template = load_template()
-        pop, report = load_folder(population, template, sex=sex.value)
-        for name, why in report.rejected.items():
-            if main:
-                typer.echo(f"skipped {name}: {why}", err=True)
-        res = train(cfg, pop, template, out, population_source=population.resolve().name,
+        parts = []
+        for folder in population:
+            pop, report = load_folder(folder, template, sex=sex.value)
+            for name, why in report.rejected.items():
+                if main:
+                    typer.echo(f"skipped {folder.name}/{name}: {why}", err=True)
+            parts.append(pop)
+        res = train(cfg, combine(parts), template, out,
+                    population_source="+".join(f.resolve().name for f in population),
                     command=["tailorme", *sys.argv[1:]])
     finally:
         _dist_teardown()
@@ -213,13 +220,14 @@ def _dist_teardown() -> None:
             dist.destroy_process_group()
 
 
-def _population_for(ck, population: Optional[Path], template, splits, what: str):
-    """``--population DIR``, else the checkpoint's training population rebuilt by its recipe."""
+def _population_for(ck, population: list[Path] | None, template, splits, what: str):
+    """``--population DIR`` (repeated: their union, in the order a ``train`` run was given
+    them), else the checkpoint's training population rebuilt by its recipe."""
     from ..learn.evaluate import training_population
-    from ..population.subjects import load_folder
+    from ..population.subjects import combine, load_folder
 
-    if population is not None:
-        return load_folder(population, template, sex=ck.sex)[0]
+    if population:
+        return combine([load_folder(p, template, sex=ck.sex)[0] for p in population])
     # what the body model's libraries print on loading goes to stderr: stdout is the JSON
     with _progress(f"rebuilding the {what} subjects from the checkpoint's recipe") as progress, \
             contextlib.redirect_stdout(sys.stderr):
@@ -228,9 +236,10 @@ def _population_for(ck, population: Optional[Path], template, splits, what: str)
 
 def evaluate_cmd(
         checkpoint: Path = typer.Argument(..., help="model checkpoint (.safetensors)"),
-        population: Optional[Path] = typer.Option(
-            None, "--population", help="population folder (default: rebuild the checkpoint's "
-            "training population from its recipe, cached in $TAILORME_CACHE)"),
+        population: Optional[list[Path]] = typer.Option(
+            None, "--population", metavar="<path>", help="population folder, repeated for a "
+            "union (default: rebuild the checkpoint's training population from its recipe, "
+            "cached in $TAILORME_CACHE)"),
         split: str = typer.Option("test", "--split", help="train, val or test"),
         json_path: Optional[Path] = JSON,
         png: Optional[Path] = typer.Option(None, "--png", help="skin error heatmap PNG")):
@@ -257,9 +266,9 @@ def ship_cmd(
         out: Path = typer.Option(..., "--out", help="shipped model file"),
         eval_json: Optional[Path] = typer.Option(None, "--eval-json",
                                                  help="evaluation JSON to embed"),
-        population: Optional[Path] = typer.Option(
-            None, "--population", help="training population folder (default: rebuilt from "
-            "the checkpoint's recipe)"),
+        population: Optional[list[Path]] = typer.Option(
+            None, "--population", metavar="<path>", help="training population folder, "
+            "repeated for a union (default: rebuilt from the checkpoint's recipe)"),
         pairs: int = typer.Option(512, "--pairs", help="Cartesian-product samples for the "
                                   "latent Gaussian (besides the training subjects)")):
     """Add the latent Gaussian of the training subjects to a checkpoint: a shipped model."""

@@ -102,8 +102,9 @@ class PopulationConfig:
     age_years: tuple[float, float] = (18.0, 65.0)
     local_change_scale: float = 1.0
     batch: int = 32
-    #: sampling recipe: "open-v1" (Anny's own distributions, the default) or "real-v2"
-    #: (calibrated to ANSUR II, tails, shape variety, poses: :mod:`.calibrate`)
+    #: sampling recipe: "open-v1" (Anny's own distributions, the default), "real-v2"
+    #: (calibrated to ANSUR II, tails, shape variety, poses: :mod:`.calibrate`) or
+    #: "real-v2-standing" (real-v2's people in the standing pose)
     sampling: str = "open-v1"
 
     def recipe(self, template: Template) -> dict:
@@ -175,11 +176,12 @@ def sample_parameters(config: PopulationConfig) -> dict[str, dict[str, np.ndarra
 
     Sex.parse(config.sex)
     if config.sampling != "open-v1":
-        from .calibrate import RECIPES, sample_real_v2
+        from .calibrate import RECIPES, STANDING, sample_real_v2
 
         if config.sampling not in RECIPES:
             raise ValueError(f"unknown sampling recipe {config.sampling!r} (use {RECIPES})")
-        return sample_real_v2(config.sex, config.n, config.seed, config.local_change_scale)
+        return sample_real_v2(config.sex, config.n, config.seed, config.local_change_scale,
+                              standing=config.sampling == STANDING)
     model = anny_model(config.sex)
     dist = SimpleShapeDistribution(model)
     n, s = config.n, config.local_change_scale
@@ -517,15 +519,19 @@ def recipe_population(template: Template, recipe: dict, splits=("train", "val", 
                       progress=None):
     """The subjects of ``splits`` of the population ``recipe`` describes, rebuilt on first use
     and cached in ``$TAILORME_CACHE/population-<hash of the recipe>/`` (only the subjects asked
-    for: a subject depends on (seed, index) alone). Returns a Population of those subjects."""
+    for: a subject depends on (seed, index) alone; a :data:`~.subjects.MIX_RECIPE` part by
+    part). Returns a Population of those subjects."""
     from ..cache import cache_dir
-    from .subjects import SPLITS, assign_splits, recipe_hash
+    from .subjects import MIX_RECIPE, SPLITS, assign_splits, combine, recipe_hash
 
     bad = [s for s in splits if s not in SPLITS]
     if bad:
         from ..errors import InvalidInputError
 
         raise InvalidInputError(f"unknown split {bad[0]!r} (use {', '.join(SPLITS)})")
+    if isinstance(recipe, dict) and recipe.get("recipe") == MIX_RECIPE:  # each part's own
+        return combine([recipe_population(template, part, splits, progress)
+                        for part in recipe.get("parts", ())])
     config = PopulationConfig.from_recipe(recipe, template)
     ids = config.ids()
     split_of = assign_splits(ids, config.seed)

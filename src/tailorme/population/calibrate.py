@@ -60,7 +60,12 @@ from ..errors import TailorMeError
 from .ansur import load_ansur
 from .pose import draw_pose, pose_names
 
-RECIPES = ("open-v1", "real-v2")
+RECIPES = ("open-v1", "real-v2", "real-v2-standing")
+#: Recipe real-v2-standing: real-v2's people (the same draws, subject for subject) in the
+#: template's standing pose. The fit carries a scan to that pose before fitting
+#: (:mod:`tailorme.register.unpose`), so a model trained for it spends none of its code on
+#: pose; real-v2's poses stay for models that fit scans as they stand.
+STANDING = "real-v2-standing"
 #: Calibrated quantities (``tailorme.core.anthropometry`` names), in solve order.
 TARGETS = ("stature", "mass", "chest", "waist_navel", "buttock", "crotch_height",
            "arm_length_skin", "biacromial")
@@ -343,13 +348,14 @@ def load_calibration(sex: str, path=None) -> dict:
 
 
 def sample_real_v2(sex: str, n: int, seed: int, scale: float = 1.0, calibration=None,
-                   start: int = 0) -> dict:
+                   start: int = 0, standing: bool = False) -> dict:
     """Parameters of subjects ``start .. start + n - 1`` of recipe real-v2.
 
     Subject k's values depend only on (``seed``, k). Returns ``{"skeletal": ..., "soft": ...,
     "targets": ...}``: the parameter tables (Anny labels, pose angles in degrees) and, per
     subject, its target quantities (metres / kg), ``age`` (years) and ``tail`` (1 for a tail
-    subject).
+    subject). ``standing`` (recipe :data:`STANDING`): the same subjects without pose angles
+    (the template's pose).
     """
     sex = Sex.parse(sex).value
     cal = calibration or load_calibration(sex)
@@ -365,5 +371,8 @@ def sample_real_v2(sex: str, n: int, seed: int, scale: float = 1.0, calibration=
     neutral[:, list(CONTROLS).index("muscle")] = free["muscle"]
     c = solve_controls(y, fmat, cal["coef"], neutral)
     out = to_parameters(sex, c, free, years)
+    if standing:  # drawn all the same, so subject k is real-v2's subject k
+        for k in pose_names():
+            del out["skeletal"][k]
     out["targets"] = {k: np.array([t[k] for t in targets]) for k in (*TARGETS, "age", "tail")}
     return out

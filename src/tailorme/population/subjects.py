@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable
 
@@ -39,6 +39,8 @@ from ..core.meshio import load_skin, load_wrap
 from ..core.template import Template
 
 SPLITS = ("train", "val", "test")
+#: The recipe of a combined population (:func:`combine`): its parts' recipes, in order.
+MIX_RECIPE = "tailorme-mix/1"
 #: The manifest of a population folder and its format name.
 MANIFEST = "population.json"
 FOLDER_FORMAT = "tailorme-population/1"
@@ -118,6 +120,37 @@ class Population:
             doc.update(recipe=self.meta["recipe"], recipe_hash=recipe_hash(self.meta["recipe"]))
         write_text_atomic(out / MANIFEST, json.dumps(doc, indent=1))
         return out
+
+
+def combine(populations: list[Population]) -> Population:
+    """One population of several of one sex: training on their union (a shipped model's
+    population beside a wider one, so that fine-tuning widens it without forgetting it). Each
+    subject keeps its split; when two parts share an id every id is prefixed by its part's
+    position (``0-f0000``, ``1-f0000``). When every part has a recipe the union's recipe is
+    :data:`MIX_RECIPE` with the parts' recipes, so it can be rebuilt like any generated one."""
+    if not populations:
+        raise InvalidInputError("no population to combine")
+    if len(populations) == 1:
+        return populations[0]
+    sexes = sorted({p.sex for p in populations})
+    if len(sexes) > 1:
+        raise InvalidInputError(f"populations of both sexes ({', '.join(sexes)}) cannot train "
+                                f"one model")
+    ids = [s.id for p in populations for s in p]
+    clash = len(set(ids)) < len(ids)
+    subjects, meas = [], {}
+    for i, p in enumerate(populations):
+        for s in p:
+            sid = f"{i}-{s.id}" if clash else s.id
+            subjects.append(replace(s, id=sid))
+            if s.id in p.measurements:
+                meas[sid] = p.measurements[s.id]
+    recipes = [p.meta.get("recipe") for p in populations]
+    meta = {"source": "mix", "parts": [{k: v for k, v in p.meta.items() if k != "recipe"}
+                                       for p in populations]}
+    if all(recipes):
+        meta["recipe"] = {"recipe": MIX_RECIPE, "parts": recipes}
+    return Population(sexes[0], tuple(subjects), meas, meta)
 
 
 def _write_pair(folder: Path, s: Subject, template: Template, fmt: str) -> None:
