@@ -246,6 +246,7 @@ def test_shipped_models_carry_a_recipe_and_no_machine_paths(template):
 
     import tailorme
     from tailorme.population.anny import RECIPE
+    from tailorme.population.subjects import MIX_RECIPE
 
     folder = Path(tailorme.__file__).parent / "weights"
     files = sorted(folder.iterdir())
@@ -256,11 +257,18 @@ def test_shipped_models_carry_a_recipe_and_no_machine_paths(template):
     for sex in ("female", "male"):
         ck = C.load_checkpoint(folder / f"{sex}.safetensors", template)
         pop = ck.provenance["population"]
-        assert pop["recipe"]["recipe"] == RECIPE and pop["recipe"]["sex"] == sex
-        assert pop["recipe"]["n"] == 200 and pop["recipe"]["seed"] == 0
-        assert pop["recipe"]["template_hash"] == template.hash
+        # the open population, alone or (fine-tuned) beside recipe real-v2-standing
+        mix = pop["recipe"]["recipe"] == MIX_RECIPE
+        parts = pop["recipe"]["parts"] if mix else [pop["recipe"]]
+        assert [p.get("sampling", "open-v1") for p in parts] in (
+            ["open-v1"], ["open-v1", "real-v2-standing"])
+        for part in parts:
+            assert part["recipe"] == RECIPE and part["sex"] == sex
+            assert part["n"] == 200 and part["seed"] == 0
+            assert part["template_hash"] == template.hash
         assert pop["hashes"]["train"] == ck.provenance["population_hash"]
-        assert pop["counts"] == {"train": 117, "val": 41, "test": 42}
+        k = len(parts)
+        assert pop["counts"] == {"train": 117 * k, "val": 41 * k, "test": 42 * k}
         ev = json.loads((folder / f"{sex}-eval.json").read_text())
-        assert ev["population"]["hash"] == pop["hashes"]["test"] and ev["n_samples"] == 42
+        assert ev["population"]["hash"] == pop["hashes"]["test"] and ev["n_samples"] == 42 * k
         assert ck.meta["extra"]["evaluation"]["mae_mm"] == ev["mae_mm"]

@@ -6,7 +6,7 @@ import pytest
 from tailorme.errors import InvalidInputError
 from tailorme.core.io import write_mesh
 from tailorme.population.subjects import (MIX_RECIPE, Population, Subject, assign_splits, combine,
-                                          load_folder, split_counts)
+                                          load_folder, recipe_text, split_counts)
 
 
 def test_split_counts_follow_the_paper():
@@ -57,16 +57,17 @@ def test_folder_roundtrip_and_bad_files(tmp_path, template, mean, bodies):
 def test_combine_keeps_splits_and_names_every_subject_once(mean, bodies):
     a = Population("female", tuple(Subject(f"f{k}", "female", b, {"k": k}, sp) for k, (b, sp)
                                    in enumerate(zip([mean, *bodies], ["train", "val", "test", "train"]))),
-                   {"f1": {"waist": 0.7}}, {"recipe": {"recipe": "r", "n": 4}})
+                   {"f1": {"waist": 0.7}}, {"recipe": {"recipe": "r", "sex": "female", "n": 4, "seed": 0}})
     b = Population("female", (Subject("f1", "female", bodies[0], {}, "test"),
                               Subject("g9", "female", bodies[2], {}, "train")),
-                   {}, {"recipe": {"recipe": "r", "n": 2}})
+                   {}, {"recipe": {"recipe": "r", "sex": "female", "n": 2, "seed": 1}})
     u = combine([a, b])
     assert [s.id for s in u] == ["0-f0", "0-f1", "0-f2", "0-f3", "1-f1", "1-g9"]
     assert [len(u.split(k)) for k in ("train", "val", "test")] == [3, 1, 2]
     assert u.measurements == {"0-f1": {"waist": 0.7}}
     assert np.array_equal(u.by_id("1-g9").layers.skin, bodies[2].skin)
     assert u.meta["recipe"] == {"recipe": MIX_RECIPE, "parts": [a.meta["recipe"], b.meta["recipe"]]}
+    assert recipe_text(u.meta["recipe"]) == "r female n=4 seed=0 + r female n=2 seed=1"
     # no clash: ids as they were; a part without a recipe: the union has none
     c = combine([a, Population("female", (Subject("g9", "female", mean),), {}, {})])
     assert [s.id for s in c][-2:] == ["f3", "g9"] and "recipe" not in c.meta

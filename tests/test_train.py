@@ -388,8 +388,10 @@ def test_ship_cli(pop, template, tmp_path):
     net.set_statistics(x.mean(0), x.std(0) + 1e-3, np.full(7, 0.5), np.full(7, 0.1))
     ck = tmp_path / "best.safetensors"
     C.save_checkpoint(ck, net, template, sex="female",
-                      provenance=C.provenance(population=population_record(pop, template)))
-    (tmp_path / "eval.json").write_text(json.dumps({"mae_mm": 1.5}))
+                      provenance=C.provenance(population=population_record(pop, template),
+                                              command=["tailorme", "train", "--population",
+                                                       str(tmp_path / "pop"), "--cache=/tmp/c"]))
+    (tmp_path / "eval.json").write_text(json.dumps({"mae_mm": 1.5, "png": str(tmp_path / "e.png")}))
     (tmp_path / "bad.json").write_text("{not json")
 
     def run(*args):
@@ -409,7 +411,11 @@ def test_ship_cli(pop, template, tmp_path):
     mean, cov = shipped.tensors["latent.mean"], shipped.tensors["latent.cov"]
     assert mean.shape == (103,) and cov.shape == (103, 103) and torch.isfinite(cov).all()
     assert torch.allclose(cov, cov.T) and (torch.diagonal(cov) >= 0).all()
-    assert shipped.meta["extra"]["evaluation"] == {"mae_mm": 1.5}
+    # no path of the machine that made it: the evaluation's, the training command's by name
+    assert shipped.meta["extra"]["evaluation"] == {"mae_mm": 1.5, "png": "e.png"}
+    assert shipped.provenance["command"] == ["tailorme", "train", "--population", "pop",
+                                             "--cache=c"]
+    assert str(tmp_path).encode() not in out.read_bytes()
     assert shipped.meta["extra"]["latent_statistics_samples"] == 8 + 4  # pairs + train subjects
     assert shipped.provenance["population"]["hashes"] == \
         population_record(pop, template)["hashes"]

@@ -279,7 +279,9 @@ def evaluate(checkpoint, population, split: str = "test", json_path=None, png_pa
     if png_path is not None:
         skin_heatmap(png_path, template, vert[N_WRAP:],
                      f"{res['sex']} {split}: mean skin error (max {vert[N_WRAP:].max():.1f} mm)")
-        res["png"] = str(png_path)
+        # beside the JSON: by the name a copy of both keeps (a shipped model's)
+        res["png"] = (os.path.relpath(png_path, Path(json_path).parent) if json_path is not None
+                      else str(png_path))
     if json_path is not None:
         from ..core.io import write_text_atomic
 

@@ -173,9 +173,12 @@ def recipe_hash(recipe: dict) -> str:
 
 
 def recipe_text(recipe: dict | None) -> str:
-    """A recipe in a few words, for messages: ``anny-population/1 female n=200 seed=0``."""
+    """A recipe in a few words, for messages: ``anny-population/1 female n=200 seed=0``; a
+    :data:`MIX_RECIPE` as its parts joined by `` + ``."""
     if not recipe:
         return "a population without a recipe"
+    if recipe.get("recipe") == MIX_RECIPE:
+        return " + ".join(recipe_text(p) for p in recipe.get("parts", ()))
     sampling = f" {recipe['sampling']}" if recipe.get("sampling") else ""
     return (f"{recipe.get('recipe')}{sampling} {recipe.get('sex')} n={recipe.get('n')} "
             f"seed={recipe.get('seed')}")

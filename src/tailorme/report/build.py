@@ -6,11 +6,11 @@
 from __future__ import annotations
 
 import platform
-import re
 import time
 from dataclasses import asdict
 from pathlib import Path
 
+from ..core.portable import sanitise
 from ..learn.checkpoint import git_commit
 from .experiments import EDITS, QUICK, ReportConfig, run_sex
 from .figures import decoupling_plot, edit_examples, map_grid
@@ -33,24 +33,6 @@ def versions() -> dict:
             out[pkg] = None
     out["commit"] = git_commit()
     return out
-
-
-def _bare(part: str) -> str:
-    """A path that says where it lives on this machine (absolute, home, or climbing out of
-    the working folder) by its last part; anything else as it is."""
-    if part.startswith(("/", "~")) or ".." in Path(part).parts:
-        return Path(part).name or part
-    return part
-
-
-def sanitise(argv) -> str:
-    """A command line without the machine's paths: each token, and each piece of it after an
-    ``=`` or a ``:`` (``--out=DIR``, ``--model SEX:NAME=PATH``), through :func:`_bare`."""
-    argv = argv.split() if isinstance(argv, str) else argv
-    out = []
-    for tok in map(str, argv):
-        out.append(re.sub(r"[^=:]+", lambda m: _bare(m.group(0)), tok))
-    return " ".join(out)
 
 
 def default_population(sex: str, template, quick: bool, model):

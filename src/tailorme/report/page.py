@@ -16,6 +16,7 @@ import os
 from pathlib import Path
 
 from ..core.io import write_text_atomic
+from ..population.subjects import recipe_text
 
 FORMAT = "tailorme-report/1"
 
@@ -154,8 +155,8 @@ def write_report(out: str | os.PathLike, doc: dict, images: dict) -> dict:
     for sex, res in doc["sexes"].items():
         rows = _rows_with_paper(res)
         split, recipe = res["split"], res["split"].get("recipe")
-        made = (f"generated, recipe {recipe.get('sampling', 'open-v1')}, {recipe.get('n')} "
-                f"subjects, seed {recipe.get('seed')}" if recipe else "a folder of registered pairs")
+        made = (f"generated: {recipe_text(recipe)}" if recipe
+                else "a folder of registered pairs")
         pop = (f"{split['n_train']} train / {split['n_test']} test subjects ({made}); test split "
                f"hash {split['hash_test'][:12]}, train split hash {split['hash_train'][:12]}")
         md += [f"## {sex}", "", pop, ""]

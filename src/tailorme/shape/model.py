@@ -226,7 +226,11 @@ def latent_statistics(model, population, template: Template, n_pairs: int = 512,
 def ship(checkpoint_path, population, out_path, template: Template | None = None,
          evaluation: dict | None = None, n_pairs: int = 512) -> Path:
     """Write ``out_path``: the checkpoint's model plus its latent Gaussian (and ``evaluation``
-    in ``extra``), loadable by :meth:`TailorMe.load`."""
+    in ``extra``), loadable by :meth:`TailorMe.load`. A shipped file names no path of the
+    machine that made it: the training command's, the evaluation's paths are kept by their
+    last component (:func:`~tailorme.core.portable.portable`)."""
+    from ..core.portable import portable
+
     template = template or load_template()
     ck = load_checkpoint(checkpoint_path, template)
     mean, cov, n = latent_statistics(ck.model, population, template, n_pairs)
@@ -234,6 +238,6 @@ def ship(checkpoint_path, population, out_path, template: Template | None = None
     if evaluation is not None:
         extra["evaluation"] = evaluation
     return save_checkpoint(out_path, ck.model, template, sex=ck.sex,
-                           provenance=ck.provenance, extra=extra,
+                           provenance=portable(ck.provenance), extra=portable(extra),
                            tensors={"latent.mean": torch.from_numpy(mean).float(),
                                     "latent.cov": torch.from_numpy(cov).float()})
