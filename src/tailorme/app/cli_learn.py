@@ -181,7 +181,6 @@ def train_cmd(
     """Train a TailorMe model (resumable; under torchrun one process per rank, DDP)."""
     from ..core.template import load_template
     from ..learn.train import TrainConfig, train
-    from ..population.subjects import combine, load_folder
 
     cfg = TrainConfig(sex=sex.value, epochs=epochs, lr=lr, beta=beta, lam=lam,
                       quads_per_batch=quads, steps_per_epoch=steps_per_epoch,
@@ -195,14 +194,7 @@ def train_cmd(
     main = int(os.environ.get("RANK", "0")) == 0
     try:
         template = load_template()
-        parts = []
-        for folder in population:
-            pop, report = load_folder(folder, template, sex=sex.value)
-            for name, why in report.rejected.items():
-                if main:
-                    typer.echo(f"skipped {folder.name}/{name}: {why}", err=True)
-            parts.append(pop)
-        res = train(cfg, combine(parts), template, out,
+        res = train(cfg, _union(population, template, sex.value, report=main), template, out,
                     population_source="+".join(f.resolve().name for f in population),
                     command=["tailorme", *sys.argv[1:]])
     finally:
@@ -220,14 +212,28 @@ def _dist_teardown() -> None:
             dist.destroy_process_group()
 
 
+def _union(folders: list[Path], template, sex: str, report: bool = True):
+    """The population of the folders (repeated ``--population``: their union, in order); the
+    files a folder rejected are reported by name on stderr."""
+    from ..population.subjects import combine, load_folder
+
+    parts = []
+    for folder in folders:
+        pop, rep = load_folder(folder, template, sex=sex)
+        for name, why in rep.rejected.items():
+            if report:
+                typer.echo(f"skipped {folder.name}/{name}: {why}", err=True)
+        parts.append(pop)
+    return combine(parts)
+
+
 def _population_for(ck, population: list[Path] | None, template, splits, what: str):
     """``--population DIR`` (repeated: their union, in the order a ``train`` run was given
     them), else the checkpoint's training population rebuilt by its recipe."""
     from ..learn.evaluate import training_population
-    from ..population.subjects import combine, load_folder
 
     if population:
-        return combine([load_folder(p, template, sex=ck.sex)[0] for p in population])
+        return _union(population, template, ck.sex)
     # what the body model's libraries print on loading goes to stderr: stdout is the JSON
     with _progress(f"rebuilding the {what} subjects from the checkpoint's recipe") as progress, \
             contextlib.redirect_stdout(sys.stderr):
