@@ -60,22 +60,53 @@ def test_fits_recover_a_body_the_model_can_represent(model, person, fits):
 
 
 def test_fast_fit_extends_only_for_skins_far_from_the_model(model, template, person, fits):
-    """A skin the model cannot represent (head enlarged by 40 %, belly pushed 6 cm out) takes
-    the extension and ends closer than without it; the representable one in the same batch
-    keeps its 10 steps and its code."""
+    """A skin the model cannot represent (head enlarged by 40 %, belly pushed 8 cm out: the
+    fast method's data term counts E at 0.1, so the belly makes it far) takes the extension
+    and ends closer than without it; the representable one in the same batch keeps its 10
+    steps and its code."""
     skin = person[1].skin
     far = skin.copy()
     head = np.flatnonzero(template.excluded_mask & (skin[:, 1] > skin[:, 1].max() - 0.25))
     c = far[head].mean(0)
     far[head] = c + 1.4 * (far[head] - c)
-    belly = np.exp(-((skin[:, 1] - 1.0) ** 2 + (skin[:, 0]) ** 2) / 0.01) * (skin[:, 2] > 0)
-    far[:, 2] += 0.06 * belly
+    belly = np.exp(-((skin[:, 1] - 1.0) ** 2 + (skin[:, 0]) ** 2) / 0.02) * (skin[:, 2] > 0)
+    far[:, 2] += 0.08 * belly
     both = Fitter(model, FitConfig())(np.stack([skin, far]))
     plain = Fitter(model, FitConfig(extend_steps=0))(far)
     assert both.steps[0] == 10 and both.steps[1] > 10
     assert np.allclose(both.code[0], fits["fast"].code[0], atol=5e-4)
     assert plain.skin_mae_mm[0] > FitConfig().extend_above_mm
     assert both.skin_mae_mm[1] < 0.95 * plain.skin_mae_mm[0], (both.skin_mae_mm, plain.skin_mae_mm)
+
+
+def test_fast_fit_weights_e_down_and_the_paper_counts_every_vertex(model, template, person):
+    """The data term: Eq. 10 for the paper's procedure (weight 1), E weighted by
+    FAST_E_WEIGHT for the fast method; a head the model lacks pulls the paper-weighted fit
+    off the body outside E more than the down-weighted one (same steps)."""
+    from tailorme.shape.fit import FAST_E_WEIGHT
+
+    assert FitConfig(method="paper").data_e_weight == 1.0
+    assert FitConfig().data_e_weight == FAST_E_WEIGHT < 1.0
+    assert FitConfig(e_weight=0.0).data_e_weight == 0.0
+    for bad in (-0.1, 1.5):
+        with pytest.raises(InvalidInputError, match="e_weight"):
+            FitConfig(e_weight=bad)
+    out = template.full_to_cut >= 0
+    r = torch.as_tensor(np.random.default_rng(0).normal(size=(2, len(out), 3)))
+    a = r.abs().mean(2).numpy()
+    for w in (1.0, 0.3, 0.0):
+        got = Fitter(model, FitConfig(e_weight=w))._data_term(r).numpy()
+        want = (a[:, out].sum(1) + w * a[:, ~out].sum(1)) / (out.sum() + w * (~out).sum())
+        assert np.allclose(got, want, rtol=1e-12)
+    skin = person[1].skin.copy()
+    head = np.flatnonzero(~out & (skin[:, 1] > skin[:, 1].max() - 0.25))
+    c = skin[head].mean(0)
+    skin[head] = c + 1.5 * (skin[head] - c)  # a head 50 % larger: E only
+    err = {}
+    for w in (1.0, FAST_E_WEIGHT):
+        res = Fitter(model, FitConfig(e_weight=w, extend_steps=0))(skin)
+        err[w] = 1000 * np.abs(res.layers[0].skin - res.target[0])[out].mean()
+    assert err[FAST_E_WEIGHT] < 0.98 * err[1.0], err
 
 
 def test_batched_fit_equals_single_fits(model, person, fits):

@@ -9,7 +9,7 @@ skin error ``mean |g_skin(z) - X|`` of the decoded sample over the 103-entry cod
   whose relative improvement is < 0.15 %; the returned code is one step past the last
   evaluated one (as the viewer returns it). Batched rows stop independently.
 * ``method="fast"`` (ours): an amortised start by the trained encoder followed by a few
-  refinement steps (and, for a skin still farther than ``extend_above_mm``, up to
+  refinement steps of the same L1 with E's vertices down-weighted (see below) (and, for a skin still farther than ``extend_above_mm``, up to
   ``extend_steps`` more; see below). The encoder needs both layers: the wrap is first guessed as the skin minus
   the mean soft-tissue offsets (rotated with the local surface normal), the skin girths are
   measured on the scan itself and the lengths on the guessed wrap; the decoded wrap replaces
@@ -31,6 +31,19 @@ model, fitted as they stand) the skin error over all vertices went 11.04 -> 7.40
 local change at +-3 SD; outside E 11.23 -> 10.42), 10.94 -> 8.08 mm (BMI 45; 12.98 -> 11.67),
 20.39 -> 16.93 mm (arms raised 20 degrees), for 22-38 more steps. Bodies the model spans
 (within 5 mm after 10 steps) are not affected.
+
+E in the data term (ours, fast method): the paper's L1 counts the vertices of E (head, hands,
+toes: about 44 % of the skin) like any other, so a fit trades the body outside E for a better
+head and hands, which the outputs never use: the wrap has no E and the scan's own head and
+hands are what a fit or an edit returns. The fast method weights E's vertices by
+:data:`FAST_E_WEIGHT` (0.1; ``e_weight`` sets it, 1 is the paper's). On 8 test subjects per
+population (shipped models, the model's population open-v1 and real-v2-standing, which it
+never saw), weights 1 / 0.1 / 0: skin error outside E female open 3.80 / 3.44 / 3.42 mm,
+real 5.38 / - / 5.08 (0.25: 5.16); male open 3.58 / 3.23 / 3.24, real 5.33 / 4.81 / 4.77; the
+inferred wrap against the truth female open 3.14 / 2.86 / 2.85, real 4.53 / - / 4.26, male
+open 3.10 / 2.82 / 2.82, real 4.59 / 4.26 / 4.24; the skin error over every vertex (Eq. 10)
+grows (female open 3.02 / 3.29 / 3.48, male real 4.11 / 4.24 / 4.52). 0.1 keeps the head and
+hands near the scan's at the figures of 0.
 
 Translation (ours, ``translate=True``, the default): the decoder places every body where the
 population stands, so a scan already aligned to the model frame by Procrustes (turned about
@@ -65,6 +78,8 @@ from ..core.layers import Layers, check_points
 from ..core.template import N_SKIN, N_WRAP
 
 METHODS = ("fast", "paper")
+#: Weight of the vertices of E in the fast method's data term (see the module notes).
+FAST_E_WEIGHT = 0.1
 
 
 @dataclass(frozen=True)
@@ -89,6 +104,7 @@ class FitConfig:
     extend_patience_rel: float = 0.002
     max_seconds: float = 300.0
     translate: bool = True
+    e_weight: float | None = None
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -100,6 +116,16 @@ class FitConfig:
                 raise InvalidInputError(f"FitConfig.{name} must be within 0 .. 10000")
         if not self.max_seconds > 0:
             raise InvalidInputError("FitConfig.max_seconds must be positive")
+        if self.e_weight is not None and not 0.0 <= self.e_weight <= 1.0:
+            raise InvalidInputError("FitConfig.e_weight must be within 0 .. 1")
+
+    @property
+    def data_e_weight(self) -> float:
+        """Weight of E's vertices in the data term: ``e_weight``, else 1 for the paper's
+        procedure and :data:`FAST_E_WEIGHT` for the fast method."""
+        if self.e_weight is not None:
+            return float(self.e_weight)
+        return 1.0 if self.method == "paper" else FAST_E_WEIGHT
 
 
 @dataclass(frozen=True, eq=False)
@@ -179,6 +205,10 @@ class Fitter:
         self._offset = t.mean_skin[self._cut] - t.mean_wrap
         self._mean_normals = vertex_normals(t.mean_skin, t.skin_faces)[self._cut]
         self._outside = torch.as_tensor(t.full_to_cut >= 0, device=model.device)
+        w = self.config.data_e_weight
+        # (23752,) vertex weights summing to 1 (None: the plain mean, bit for bit the paper's)
+        wv = np.where(t.full_to_cut >= 0, 1.0, w)
+        self._weights = None if w == 1.0 else torch.as_tensor(wv / wv.sum(), device=model.device)
 
     def _shift(self, decoded_skin, target):
         """(B, 1, 3) L1-optimal translation of each decoded skin onto its target: the per-axis
@@ -187,6 +217,13 @@ class Fitter:
             return torch.zeros((len(target), 1, 3), dtype=target.dtype, device=target.device)
         res = (target - decoded_skin)[:, self._outside]
         return res.median(dim=1, keepdim=True).values
+
+    def _data_term(self, residual: torch.Tensor) -> torch.Tensor:
+        """(B,) L1 data term of (B, 23752, 3) residuals: the mean absolute coordinate (Eq. 10)
+        with E's vertices weighted by :attr:`FitConfig.data_e_weight` (1: the paper's)."""
+        if self._weights is None:
+            return residual.abs().mean(dim=(1, 2))
+        return residual.abs().mean(dim=2) @ self._weights.to(residual.dtype)
 
     # wrap guess ----------------------------------------------------------------------------
     def guess_wrap(self, skin: np.ndarray) -> np.ndarray:
@@ -281,7 +318,7 @@ class Fitter:
                 break
             x = self.model.decode(z, grad=True)
             skin = x[:, N_WRAP:]
-            per = (skin + self._shift(skin.detach(), tgt) - tgt).abs().mean(dim=(1, 2))
+            per = self._data_term(skin + self._shift(skin.detach(), tgt) - tgt)
             loss = per.detach().double().cpu().numpy()
             hist.append(float(1000 * loss.mean()))
             if progress is not None:
