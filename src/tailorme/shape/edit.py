@@ -75,7 +75,9 @@ class EditConfig:
     fd_step : finite-difference step of the Jacobian, z-score units
     max_step : largest change of a coefficient per iteration, z-score units
     direction : ``"injected"`` (solve for the injected entries only) or ``"conditional"``
-        (move along the population regression of the part's code, :meth:`Editor.directions`)
+        (move along the population regression of the part's code, :meth:`Editor.directions`);
+        an injected solve that ends at ``max_iter`` is solved again the conditional way and
+        the nearer of the two kept (each solve has ``max_iter`` and ``max_seconds``)
     hold : measurements not asked for that are held: ``"auto"``, ``"all"`` or ``"none"``
         (:meth:`Editor.__call__`)
     local : confine measurement edits to their body region (:func:`region_weights`)
@@ -196,7 +198,7 @@ class EditResult:
 
     ``stopped``: what ended the solve: ``"met"`` (every request within its tolerance),
     ``"iterations"`` (``max_iter`` reached), ``"seconds"`` (``max_seconds`` reached) or
-    ``"none"`` (nothing to solve)."""
+    ``"none"`` (nothing to solve). ``direction``: the code directions of the solve kept."""
 
     code: np.ndarray
     layers: Layers
@@ -206,6 +208,7 @@ class EditResult:
     iterations: int
     seconds: float
     stopped: str = "met"
+    direction: str = "injected"  # the directions of the solve kept (see Editor.__call__)
 
     @property
     def errors_mm(self) -> dict:
@@ -310,11 +313,19 @@ class Editor:
             requested[k] = goal[names.index(k)]
         asked = [names.index(k) for k in requested]
         solve = asked + self._held(request, hold_others)
-        it, stopped = 0, "none"
+        it, stopped, kind = 0, "none", cfg.direction
         if solve:
             start = None if request.latents else before  # measured at the solve's start
-            new, it, stopped = self._solve(new, goal, start, solve, len(asked), scan, base,
-                                           weights)
+            args = (goal, start, solve, len(asked), scan, base, weights)
+            first = self._solve(new, *args)
+            if first[2] == "iterations" and kind == "injected":
+                # the injected entries alone cannot meet every row (a leg edit's held
+                # abdomen, on some bodies): the population's directions get one solve too,
+                # and the one that ends nearer its tolerances is kept
+                second = self._solve(new, *args, kind="conditional")
+                if second[3] < first[3]:
+                    first, kind = second, "conditional"
+            new, it, stopped, _ = first
         w, s = self.outputs(new, scan, base, weights)
         after = self.measure(w, s)[0]
         skin = s[0]
@@ -323,7 +334,7 @@ class Editor:
         return EditResult(new, Layers(w[0], skin), dict(zip(names, before.tolist())),
                           dict(zip(names, after.tolist())),
                           {k: float(v) for k, v in requested.items()}, it,
-                          time.perf_counter() - t0, stopped)
+                          time.perf_counter() - t0, stopped, kind)
 
     def _held(self, request: EditRequest, hold_others) -> list[int]:
         """Indices of the measurements kept at their values (see :meth:`__call__`)."""
@@ -338,8 +349,9 @@ class Editor:
                     if layout.is_skeleton_measurement(names[i]) or not girth_asked]
         return free if hold_others else []
 
-    def directions(self) -> np.ndarray:
-        """(7, 103) code direction of each measurement (row k moves its z-score by 1).
+    def directions(self, kind: str | None = None) -> np.ndarray:
+        """(7, 103) code direction of each measurement (row k moves its z-score by 1), of
+        ``kind`` (default: the config's ``direction``).
 
         ``"injected"``: the unit vector of the injected entry. ``"conditional"``: the
         regression of the measurement's part (skeleton or soft tissue) of the code on that
@@ -352,22 +364,23 @@ class Editor:
         d = np.zeros((len(layout.measurements), model.n_code))
         for k, name in enumerate(layout.measurements):
             j = layout.slot(name)
-            if self.config.direction == "conditional":
+            if (kind or self.config.direction) == "conditional":
                 part = layout.part(layout.part_of(j))
                 d[k, part] = cov[part, j] / cov[j, j]
             d[k, j] = 1.0
         return d
 
-    def _solve(self, code, goal, before, solve, n_asked, scan, base, weights):
+    def _solve(self, code, goal, before, solve, n_asked, scan, base, weights, kind=None):
         """Levenberg-Marquardt / Broyden on the coefficients of the directions of the
         measurements ``solve`` (the first ``n_asked`` requested, the rest held). Held rows
         weigh half, need only ``hold_tol`` and their residuals are compressed beyond
         ``hold_cap`` (``c asinh(r / c)``): the level of a protrusion girth (abdomen) can jump
         between two bumps of a profile, and such a jump must not steer the requested ones.
-        Returns the code, the iteration count and what stopped the solve."""
+        Returns the code, the iteration count, what stopped the solve and how far it ended
+        from its tolerances (the largest residual over its tolerance: <= 1 is met)."""
         cfg, model, names = self.config, self.model, self.model.measurements
         t_end = time.perf_counter() + cfg.max_seconds
-        D = self.directions()[solve]                       # (k, 103)
+        D = self.directions(kind)[solve]                   # (k, 103)
         std = np.array([model.measurement_std(names[i]) for i in solve])
         k = len(solve)
 
@@ -416,7 +429,7 @@ class Editor:
                 J, fresh = jacobian(u, r), True
             else:
                 mu *= 10.0
-        return code + u @ D, it, stopped
+        return code + u @ D, it, stopped, float(np.max(np.abs(r) / tols))
 
 
 def measure_output(wraps, skins, template, smooth: bool = True) -> dict:

@@ -287,6 +287,10 @@ class Pipeline:
         post = self.post(edited, scan=scan, resolve=side)
         t3 = time.perf_counter()
         notes = _fit_notes(res, self.fit_config, u)
+        if ed.direction != self.edit_config.direction:
+            notes.append(f"the edit moved along the population's ({ed.direction}) directions: "
+                         f"the injected entries alone did not meet it in "
+                         f"{self.edit_config.max_iter} iterations")
         if ed.stopped in ("iterations", "seconds"):
             bound = (f"{self.edit_config.max_iter} iterations" if ed.stopped == "iterations"
                      else f"{self.edit_config.max_seconds:g} s")
