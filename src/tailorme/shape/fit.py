@@ -9,20 +9,21 @@ skin error ``mean |g_skin(z) - X|`` of the decoded sample over the 103-entry cod
   whose relative improvement is < 0.15 %; the returned code is one step past the last
   evaluated one (as the viewer returns it). Batched rows stop independently.
 * ``method="fast"`` (ours): an amortised start by the trained encoder followed by a few
-  refinement steps of the same L1 with E's vertices down-weighted (see below) (and, for a skin still farther than ``extend_above_mm``, up to
-  ``extend_steps`` more; see below). The encoder needs both layers: the wrap is first guessed as the skin minus
-  the mean soft-tissue offsets (rotated with the local surface normal), the skin girths are
-  measured on the scan itself and the lengths on the guessed wrap; the decoded wrap replaces
-  the guess for the next encoder pass (6 passes: each also re-centres the scan, see below;
-  on a decoded sample moved by the alignment, 3 passes left 5.3 mm outside E, 6 left 4.3 mm
-  at the same fit time, since a pass costs no backward); then ``refine_steps`` (10) Adam steps with
-  the viewer's settings and the best evaluated code is kept. On 4 test subjects of the open
+  refinement steps of the same L1 with E's vertices down-weighted (and, for a skin still
+  farther than ``extend_above_mm``, up to ``extend_steps`` more; both below). The encoder
+  needs both layers: the wrap is first guessed as the skin minus the mean soft-tissue
+  offsets (rotated with the local surface normal), the skin girths are measured on the scan
+  itself and the lengths on the guessed wrap; the decoded wrap replaces the guess for the
+  next encoder pass (6 passes: each also re-centres the scan, see below; on a decoded sample
+  moved by the alignment, 3 passes left 5.3 mm outside E, 6 left 4.3 mm at the same fit
+  time, since a pass costs no backward); then ``refine_steps`` (10) Adam steps with the
+  viewer's settings and the best evaluated code is kept. On 4 test subjects of the open
   population this gave a skin / wrap MAE of 4.3 / 3.6 mm against 5.0 / 4.5 mm for the paper's
   procedure (early model; see ``bench/fit_edit.py`` for the shipped one).
 
 Extension (ours, fast method): a body far from the population (severe obesity, extreme local
-shape) is still improving after the 10 refinement steps, mostly in E (head, hands), whose
-vertices the L1 objective counts like any other. Rows whose best skin error is above
+shape) is still improving after the 10 refinement steps (measured when E counted fully:
+mostly in E, the head and hands). Rows whose best skin error is above
 ``extend_above_mm`` (5 mm) take up to ``extend_steps`` (40) more steps from their best code
 (fresh Adam moments, the same settings), stopping when no row improved by
 ``extend_patience_rel`` (0.2 %) in ``extend_patience`` (8) steps; the best code is kept. On
@@ -37,13 +38,13 @@ toes: about 44 % of the skin) like any other, so a fit trades the body outside E
 head and hands, which the outputs never use: the wrap has no E and the scan's own head and
 hands are what a fit or an edit returns. The fast method weights E's vertices by
 :data:`FAST_E_WEIGHT` (0.1; ``e_weight`` sets it, 1 is the paper's). On 8 test subjects per
-population (shipped models, the model's population open-v1 and real-v2-standing, which it
-never saw), weights 1 / 0.1 / 0: skin error outside E female open 3.80 / 3.44 / 3.42 mm,
+population (the open-v1 models, on open-v1 and on real-v2-standing, which they never saw),
+weights 1 / 0.1 / 0: skin error outside E female open 3.80 / 3.44 / 3.42 mm,
 real 5.38 / - / 5.08 (0.25: 5.16); male open 3.58 / 3.23 / 3.24, real 5.33 / 4.81 / 4.77; the
 inferred wrap against the truth female open 3.14 / 2.86 / 2.85, real 4.53 / - / 4.26, male
 open 3.10 / 2.82 / 2.82, real 4.59 / 4.26 / 4.24; the skin error over every vertex (Eq. 10)
-grows (female open 3.02 / 3.29 / 3.48, male real 4.11 / 4.24 / 4.52). 0.1 keeps the head and
-hands near the scan's at the figures of 0.
+grows (female open 3.02 / 3.29 / 3.48, male real 4.11 / 4.24 / 4.52). 0.1 reaches the
+figures of 0 and keeps the decoded head and hands nearer the scan's.
 
 Translation (ours, ``translate=True``, the default): the decoder places every body where the
 population stands, so a scan already aligned to the model frame by Procrustes (turned about
