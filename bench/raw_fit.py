@@ -6,7 +6,7 @@ z or y up, m / cm / mm: harder than the held-back real scans are expected to be)
 :data:`register.CASES` (Anny bodies the population never drew, in their own poses, SMPL's
 vertex count or a noisy cloud: people the model can represent) are written as PLY files in
 their own frame and units, one folder per sex, and each folder goes through one real
-``tailorme fit FOLDER -o OUT --sex S`` process (registration, pose step, fit,
+``tailorme fit FOLDER -o OUT --sex S`` process (registration with its pose step, fit,
 post-processing, export). Reported per file, from the command's own JSON: its exit status's
 verdict (the quality gate: skin error outside E <= 10 mm, no crossing), the fit's skin error
 outside E against the registered scan, the registration's residuals both ways (issue 12's
