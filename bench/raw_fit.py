@@ -88,12 +88,12 @@ def main(argv=None) -> int:
         if sex not in ("female", "male") or not path:
             ap.error(f"--model {m!r}: use SEX=CKPT with SEX female or male")
         models[sex] = path
-    pool = {**BEYOND, **{k: CASES[k] for k in PLAIN}}
-    names = args.cases.split(",") if args.cases else list(pool)
-    unknown = [n for n in names if n not in {**CASES, **BEYOND}]
+    known = {**CASES, **BEYOND}
+    names = args.cases.split(",") if args.cases else [*BEYOND, *PLAIN]
+    unknown = [n for n in names if n not in known]
     if unknown:
         ap.error(f"--cases: unknown {', '.join(unknown)}")
-    cases = {n: {**CASES, **BEYOND}[n] for n in names}
+    cases = {n: known[n] for n in names}
     from tailorme.core.io import write_text_atomic
     from tailorme.core.portable import portable
     from tailorme.core.template import load_template
