@@ -56,38 +56,43 @@ def test_fits_recover_a_body_the_model_can_represent(model, person, fits):
         assert res.code.shape == (1, 103) and np.isfinite(res.code).all()
     # the viewer's rule stops early, within its 100 steps
     assert 1 <= fits["paper"].steps[0] <= 100
-    assert fits["fast"].steps[0] == FitConfig().refine_steps == 10
+    assert fits["fast"].steps[0] == FitConfig().refine_steps == 8
 
 
 def test_fast_fit_extends_only_for_skins_far_from_the_model(model, template, person, fits):
-    """A skin the model cannot represent (head enlarged by 40 %, belly pushed 8 cm out: the
-    fast method's data term counts E at 0.1, so the belly makes it far) takes the extension
-    and ends closer than without it; the representable one in the same batch keeps its 10
-    steps and its code."""
+    """A skin the model cannot represent (head enlarged by 40 %, belly pushed 15 cm out: the
+    fast method's data term leaves E out, so the belly makes it far) takes the extension
+    and ends closer outside E than without it; the representable one in the same batch keeps
+    its refinement steps and its code."""
     skin = person[1].skin
     far = skin.copy()
     head = np.flatnonzero(template.excluded_mask & (skin[:, 1] > skin[:, 1].max() - 0.25))
     c = far[head].mean(0)
     far[head] = c + 1.4 * (far[head] - c)
-    belly = np.exp(-((skin[:, 1] - 1.0) ** 2 + (skin[:, 0]) ** 2) / 0.02) * (skin[:, 2] > 0)
-    far[:, 2] += 0.08 * belly
+    belly = np.exp(-((skin[:, 1] - 1.0) ** 2 + (skin[:, 0]) ** 2) / 0.03) * (skin[:, 2] > 0)
+    far[:, 2] += 0.15 * belly
     both = Fitter(model, FitConfig())(np.stack([skin, far]))
     plain = Fitter(model, FitConfig(extend_steps=0))(far)
-    assert both.steps[0] == 10 and both.steps[1] > 10
+    n = FitConfig().refine_steps
+    assert both.steps[0] == n and both.steps[1] > n
     assert np.allclose(both.code[0], fits["fast"].code[0], atol=5e-4)
-    assert plain.skin_mae_mm[0] > FitConfig().extend_above_mm
-    assert both.skin_mae_mm[1] < 0.95 * plain.skin_mae_mm[0], (both.skin_mae_mm, plain.skin_mae_mm)
+    out = ~template.excluded_mask
+    err = [1000 * np.abs(r.layers[b].skin - r.target[b])[out].mean()
+           for r, b in ((plain, 0), (both, 1))]
+    assert err[0] > FitConfig().extend_above_mm
+    assert err[1] < err[0] - 0.2, err  # measured 6.38 -> 6.06 mm
 
 
-def test_fast_fit_weights_e_down_and_the_paper_counts_every_vertex(model, template, person):
-    """The data term: Eq. 10 for the paper's procedure (weight 1), E weighted by
-    FAST_E_WEIGHT for the fast method; a head the model lacks pulls the paper-weighted fit
-    off the body outside E more than the down-weighted one (same steps)."""
+def test_fast_fit_leaves_e_out_and_the_paper_counts_every_vertex(model, template, person):
+    """The data term: Eq. 10 for the paper's procedure (weight 1, every skin row), E weighted
+    by FAST_E_WEIGHT (0: the skin rows outside E only) for the fast method; a head the model
+    lacks pulls the paper-weighted fit off the body outside E more than the fast one's (same
+    steps)."""
     from tailorme.shape.fit import FAST_E_WEIGHT
 
     assert FitConfig(method="paper").data_e_weight == 1.0
-    assert FitConfig().data_e_weight == FAST_E_WEIGHT < 1.0
-    assert FitConfig(e_weight=0.0).data_e_weight == 0.0
+    assert FitConfig().data_e_weight == FAST_E_WEIGHT == 0.0
+    assert FitConfig(e_weight=0.3).data_e_weight == 0.3
     for bad in (-0.1, 1.5):
         with pytest.raises(InvalidInputError, match="e_weight"):
             FitConfig(e_weight=bad)
@@ -95,7 +100,11 @@ def test_fast_fit_weights_e_down_and_the_paper_counts_every_vertex(model, templa
     r = torch.as_tensor(np.random.default_rng(0).normal(size=(2, len(out), 3)))
     a = r.abs().mean(2).numpy()
     for w in (1.0, 0.3, 0.0):
-        got = Fitter(model, FitConfig(e_weight=w))._data_term(r).numpy()
+        fit = Fitter(model, FitConfig(e_weight=w))
+        rows = fit._rows
+        assert np.array_equal(rows, np.flatnonzero(out) if w == 0.0 else np.arange(len(out)))
+        assert fit._fit_plan.n_rows == len(rows)
+        got = fit._data_term(r[:, rows]).numpy()
         want = (a[:, out].sum(1) + w * a[:, ~out].sum(1)) / (out.sum() + w * (~out).sum())
         assert np.allclose(got, want, rtol=1e-12)
     skin = person[1].skin.copy()

@@ -147,6 +147,21 @@ def test_vertex_normals_of_a_sphere_are_radial(weighting):
         G.vertex_normals(V, F, "mean")
 
 
+def test_angle_normals_match_a_numpy_reference():
+    """The compiled angle-weighted normals: the unit face normals times the corner angles,
+    summed per vertex (a plain numpy evaluation), on a noisy sphere."""
+    V, F = icosphere(3, 0.5)
+    V = V + np.random.default_rng(0).normal(scale=0.01, size=V.shape)
+    fn = G.face_normals(V, F)
+    ref = np.zeros_like(V)
+    for k in range(3):
+        e1, e2 = V[F[:, (k + 1) % 3]] - V[F[:, k]], V[F[:, (k + 2) % 3]] - V[F[:, k]]
+        cos = np.sum(e1 * e2, 1) / (np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1))
+        np.add.at(ref, F[:, k], fn * np.arccos(cos)[:, None])
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    np.testing.assert_allclose(G.vertex_normals(V, F), ref, atol=1e-12)
+
+
 def test_face_normals_point_outwards():
     V, F = cube()
     n = G.face_normals(V, F)

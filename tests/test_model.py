@@ -214,6 +214,33 @@ def test_small_forward_backward(small_net):
     torch.testing.assert_close(net.decode(code), recon)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_decode_plan_rows_equal_the_full_decode_and_its_gradient(small_net, seed):
+    """A decode restricted to some output rows (any order, repeats, both meshes) gives those
+    rows of the full decode bit for bit, and the same gradient of a loss on them."""
+    net, h = small_net
+    g = torch.Generator().manual_seed(seed)
+    n = h.n(0)
+    rows = torch.randint(0, n, (int(torch.randint(1, n, (1,), generator=g)),), generator=g)
+    code = torch.randn(3, net.config.n_code, generator=g)
+    plan = net.decode_plan(rows.numpy())
+    assert plan.n_rows == len(rows)
+    w = torch.randn(3, len(rows), 3, generator=g)
+    got, want = [], []
+    for dec in (lambda c: net.decode(c, plan), lambda c: net.decode(c)[:, rows]):
+        c = code.clone().requires_grad_(True)
+        y = dec(c)
+        (y * w).sum().backward()
+        got.append(y.detach()), want.append(c.grad)
+    assert torch.equal(got[0], got[1])
+    torch.testing.assert_close(want[0], want[1], rtol=1e-5, atol=1e-6)
+    full = net.decode_plan(np.arange(n))
+    assert full.top is None and torch.equal(net.decode(code, full), net.decode(code))
+    for bad in ([], [n], [-1], [[0, 1]]):
+        with pytest.raises(ValueError, match="rows"):
+            net.decode_plan(np.array(bad, dtype=np.int64))
+
+
 def test_state_dict_holds_weights_and_statistics(small_net):
     net, h = small_net
     keys = set(net.state_dict())

@@ -13,7 +13,8 @@ Network (:class:`TailorMeNet`, the reference ``AE`` layout of SpiralNet++):
   measurements (metres, :data:`tailorme.core.measure.MEASUREMENTS` order) z-scored by the buffers
   ``m_mean``, ``m_std``;
 * decoder: Linear(103 -> n_4 * 64), for level l = 3..0 up-sample -> SpiralConv -> ELU
-  (channels 64, 32, 32, 32), final SpiralConv(32 -> 3) without activation, de-normalised to m.
+  (channels 64, 32, 32, 32), final SpiralConv(32 -> 3) without activation, de-normalised to m;
+  :meth:`TailorMeNet.decode_plan` restricts a decode to some output rows (:class:`DecodePlan`).
 
 Weights: Xavier-uniform, zero biases (as the reference).
 """
@@ -165,8 +166,8 @@ def spiral_conv(x: torch.Tensor, spiral: torch.Tensor, weight: torch.Tensor,
     spiral gives columns ``s*C .. s*C + C - 1``). When C_out < C the same map is evaluated as
     "project, then gather and sum" (``y_v = sum_s W_s x_spiral[v,s]``), which moves C_out / C of
     the memory (the final 32 -> 3 layer). ``transpose``: see :func:`gather`; ``projected``:
-    :func:`transpose_csr` of :func:`projected_index`, the same for the projected form (its
-    scatter-add backward was a fifth of a fit step on 2 cores).
+    ``(index, crow, col)``, :func:`projected_index` and its :func:`transpose_csr`, the same
+    for the projected form (its scatter-add backward was a fifth of a fit step on 2 cores).
     """
     b, n_in, c = x.shape
     n, s = spiral.shape
@@ -174,7 +175,9 @@ def spiral_conv(x: torch.Tensor, spiral: torch.Tensor, weight: torch.Tensor,
     if o < c:
         w = weight.reshape(o, s, c).permute(2, 1, 0).reshape(c, s * o)
         p = (x @ w).reshape(b, n_in * s, o)  # row u * s + k: W_k x_u
-        y = gather(p, projected_index(spiral), projected).reshape(b, n, s, o).sum(2)
+        index, tr = ((projected_index(spiral), None) if projected is None
+                     else (projected[0], projected[1:]))
+        y = gather(p, index, tr).reshape(b, n, s, o).sum(2)
         return y if bias is None else y + bias
     g = gather(x, spiral.reshape(-1), transpose).reshape(b, n, s * c)
     return F.linear(g, weight, bias)
@@ -192,6 +195,53 @@ def pool_up(x: torch.Tensor, index: torch.Tensor, weight: torch.Tensor,
     n, k = index.shape
     g = gather(x, index.reshape(-1), transpose).reshape(b, n, k, c)
     return (g * weight[None, :, :, None]).sum(2)
+
+
+@dataclass(frozen=True, eq=False)
+class ConvTables:
+    """Index tables of one :func:`spiral_conv`: ``spiral`` (N, S) rows of its input, the
+    :func:`transpose_csr` of its gather and, for the projected form, its projected rows and
+    their transpose (``(index, crow, col)``)."""
+
+    spiral: torch.Tensor
+    transpose: tuple | None = None
+    projected: tuple | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class UpTables:
+    """Index tables of one :func:`pool_up`: ``index`` (n_fine, 3) rows of its input, ``weight``
+    (n_fine, 3) and the :func:`transpose_csr` of its gather."""
+
+    index: torch.Tensor
+    weight: torch.Tensor
+    transpose: tuple | None = None
+
+
+def _renumber(index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(kept, local)``: the sorted distinct entries of ``index`` and ``index`` renumbered
+    into them (``kept[local] == index``)."""
+    return torch.unique(index, return_inverse=True)
+
+
+@dataclass(frozen=True, eq=False)
+class DecodePlan:
+    """A decode restricted to output rows ``rows`` (R,): each layer is evaluated only at the
+    rows the next finer layer reads (``up`` / ``conv`` per level, coarse to fine as the decoder
+    runs; ``top`` the rows of the linear layer's output kept, None for all). The output of
+    those rows is bit for bit the full decode's. Why: a fit reads only the skin (the paper's
+    L1) or the skin outside E (the fast fit), and the 37,143-row level-0 layers dominate a
+    decode: the skin outside E costs 0.4 of a full forward and backward on 2 cores."""
+
+    rows: torch.Tensor
+    top: torch.Tensor | None
+    up: tuple
+    conv: tuple
+    out: ConvTables
+
+    @property
+    def n_rows(self) -> int:
+        return len(self.rows)
 
 
 # --------------------------------------------------------------------------------------------
@@ -214,14 +264,23 @@ class SpiralConv(nn.Module):
         self.register_buffer("t_crow", crow, persistent=False)
         self.register_buffer("t_col", col, persistent=False)
         if out_channels < in_channels:  # the "project, then gather" form
-            crow, col = transpose_csr(projected_index(self.spiral), n_in * self.spiral.shape[1])
+            index = projected_index(self.spiral)
+            crow, col = transpose_csr(index, n_in * self.spiral.shape[1])
+            self.register_buffer("p_index", index, persistent=False)
             self.register_buffer("p_crow", crow, persistent=False)
             self.register_buffer("p_col", col, persistent=False)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        proj = ((self.p_crow, self.p_col) if self.out_channels < self.in_channels else None)
-        return spiral_conv(x, self.spiral, self.linear.weight, self.linear.bias,
-                           (self.t_crow, self.t_col), proj)
+    def tables(self) -> "ConvTables":
+        """The full-resolution tables of this layer."""
+        proj = ((self.p_index, self.p_crow, self.p_col) if self.out_channels < self.in_channels
+                else None)
+        return ConvTables(self.spiral, (self.t_crow, self.t_col), proj)
+
+    def forward(self, x: torch.Tensor, tables: "ConvTables | None" = None) -> torch.Tensor:
+        """``tables``: the layer on other rows (a :class:`DecodePlan` level), else all."""
+        tb = tables or self.tables()
+        return spiral_conv(x, tb.spiral, self.linear.weight, self.linear.bias, tb.transpose,
+                           tb.projected)
 
 
 class Down(nn.Module):
@@ -245,8 +304,12 @@ class Up(nn.Module):
         self.register_buffer("t_crow", crow, persistent=False)
         self.register_buffer("t_col", col, persistent=False)
 
-    def forward(self, x):
-        return pool_up(x, self.index, self.weight, (self.t_crow, self.t_col))
+    def tables(self) -> "UpTables":
+        return UpTables(self.index, self.weight, (self.t_crow, self.t_col))
+
+    def forward(self, x, tables: "UpTables | None" = None):
+        tb = tables or self.tables()
+        return pool_up(x, tb.index, tb.weight, tb.transpose)
 
 
 class TailorMeNet(nn.Module):
@@ -356,16 +419,41 @@ class TailorMeNet(nn.Module):
         m_skel, m_soft = self.normalize_measurements(measurements)
         return self.layout.build(z_skel, m_skel, z_soft, m_soft)
 
-    def decode(self, code: torch.Tensor) -> torch.Tensor:
-        """(B, 103) -> (B, N, 3) metres."""
+    def decode(self, code: torch.Tensor, plan: DecodePlan | None = None) -> torch.Tensor:
+        """(B, 103) -> (B, N, 3) metres; with a :class:`DecodePlan` (B, R, 3): its rows only."""
         if code.ndim != 2 or code.shape[1] != self.config.n_code:
             raise ValueError(f"code must be (B, {self.config.n_code}), got {tuple(code.shape)}")
         if not self.config.inject_measurements:
             code = code * self._latent_mask
         h = self.dec_lin(code).reshape(code.shape[0], self.n_coarse, -1)
+        if plan is not None and plan.top is not None:
+            h = h[:, plan.top]
         for l in range(len(self.dec) - 1, -1, -1):
-            h = F.elu(self.dec[l](self.up[l](h)))
-        return self.denormalize(self.out(h))
+            up, conv = (None, None) if plan is None else (plan.up[l], plan.conv[l])
+            h = F.elu(self.dec[l](self.up[l](h, up), conv))
+        if plan is None:
+            return self.denormalize(self.out(h))
+        return self.out(h, plan.out) * self.x_std[plan.rows] + self.x_mean[plan.rows]
+
+    def decode_plan(self, rows) -> DecodePlan:
+        """The :class:`DecodePlan` of output rows ``rows`` (R,) (on this module's device;
+        build it after moving the module)."""
+        rows = torch.as_tensor(np.asarray(rows), dtype=torch.long, device=self.x_mean.device)
+        if rows.ndim != 1 or not len(rows) or rows.min() < 0 or rows.max() >= self.n_vertices:
+            raise ValueError(f"rows must be a non-empty 1-d array of rows < {self.n_vertices}")
+        sp = self.out.spiral[rows]
+        need, local = _renumber(sp)  # level-0 features the output layer reads
+        s = sp.shape[1]
+        index = projected_index(local)
+        out = ConvTables(local, None, (index, *transpose_csr(index, len(need) * s)))
+        up, conv = [None] * len(self.dec), [None] * len(self.dec)
+        for l in range(len(self.dec)):  # fine to coarse: what each layer reads of the coarser
+            read, local = _renumber(self.dec[l].spiral[need])
+            conv[l] = ConvTables(local, transpose_csr(local, len(read)))
+            need, local = _renumber(self.up[l].index[read])
+            up[l] = UpTables(local, self.up[l].weight[read], transpose_csr(local, len(need)))
+        top = None if len(need) == self.n_coarse else need
+        return DecodePlan(rows, top, tuple(up), tuple(conv), out)
 
     def forward(self, x: torch.Tensor, measurements: torch.Tensor):
         """``(recon (B, N, 3) m, z_skel, z_soft)``; measurements (B, 7) metres."""

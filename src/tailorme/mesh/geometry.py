@@ -26,64 +26,58 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray, normalize: bool = True
 
 
 @nb.njit(parallel=True, cache=True)
-def _area_normals(V, F, out):  # pragma: no cover - compiled
-    """out[b, v] = normalised sum of the cross products of the faces around v, one body per
-    thread (summed corner by corner, k = 0, 1, 2 over all faces, as a scatter-add would)."""
+def _vertex_normals(V, F, angle, out):  # pragma: no cover - compiled
+    """out[b, v] = normalised sum over the faces around v of the face's cross product
+    (``angle`` False: area weights) or its unit normal times its angle at v, one body per
+    thread (corner by corner, k = 0, 1, 2, each summed as a bincount)."""
     for b in nb.prange(V.shape[0]):
         fn = np.empty((F.shape[0], 3))
         for f in range(F.shape[0]):
             i, j, l = F[f, 0], F[f, 1], F[f, 2]
             e0, e1, e2 = V[b, j, 0] - V[b, i, 0], V[b, j, 1] - V[b, i, 1], V[b, j, 2] - V[b, i, 2]
             g0, g1, g2 = V[b, l, 0] - V[b, i, 0], V[b, l, 1] - V[b, i, 1], V[b, l, 2] - V[b, i, 2]
-            fn[f, 0], fn[f, 1], fn[f, 2] = e1 * g2 - e2 * g1, e2 * g0 - e0 * g2, e0 * g1 - e1 * g0
+            n0, n1, n2 = e1 * g2 - e2 * g1, e2 * g0 - e0 * g2, e0 * g1 - e1 * g0
+            s = 1.0 / max(np.sqrt(n0 * n0 + n1 * n1 + n2 * n2), 1e-300) if angle else 1.0
+            fn[f, 0], fn[f, 1], fn[f, 2] = n0 * s, n1 * s, n2 * s
+        acc = np.empty((V.shape[1], 3))
         for k in range(3):
+            acc[:] = 0.0
             for f in range(F.shape[0]):
-                v = F[f, k]
-                out[b, v, 0] += fn[f, 0]
-                out[b, v, 1] += fn[f, 1]
-                out[b, v, 2] += fn[f, 2]
+                p, w = F[f, k], 1.0
+                if angle:
+                    q, r = F[f, (k + 1) % 3], F[f, (k + 2) % 3]
+                    a0, a1, a2 = (V[b, q, 0] - V[b, p, 0], V[b, q, 1] - V[b, p, 1],
+                                  V[b, q, 2] - V[b, p, 2])
+                    c0, c1, c2 = (V[b, r, 0] - V[b, p, 0], V[b, r, 1] - V[b, p, 1],
+                                  V[b, r, 2] - V[b, p, 2])
+                    nn = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2) * np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+                    w = np.arccos(min(max((a0 * c0 + a1 * c1 + a2 * c2) / max(nn, 1e-300), -1.0),
+                                      1.0))
+                acc[p, 0] += fn[f, 0] * w
+                acc[p, 1] += fn[f, 1] * w
+                acc[p, 2] += fn[f, 2] * w
+            out[b] += acc
         for v in range(V.shape[1]):
-            s = 1.0 / max(np.sqrt(out[b, v, 0] ** 2 + out[b, v, 1] ** 2 + out[b, v, 2] ** 2), 1e-20)
+            s = 1.0 / max(np.sqrt(out[b, v, 0] ** 2 + out[b, v, 1] ** 2 + out[b, v, 2] ** 2), 1e-300)
             out[b, v, 0] *= s
             out[b, v, 1] *= s
             out[b, v, 2] *= s
-
-
-def _angle_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    fn = face_normals(v, faces)
-    out = np.zeros_like(v)
-    for k in range(3):
-        p = v[faces[:, k]]
-        e1 = v[faces[:, (k + 1) % 3]] - p
-        e2 = v[faces[:, (k + 2) % 3]] - p
-        cos = np.einsum("ij,ij->i", e1, e2) / np.maximum(
-            np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-300)
-        ang = np.arccos(np.clip(cos, -1.0, 1.0))
-        w = fn * ang[:, None]
-        for c in range(3):  # bincount sums in the order np.add.at does, 20x faster
-            out[:, c] += np.bincount(faces[:, k], w[:, c], minlength=len(v))
-    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray, weighting: str = "angle") -> np.ndarray:
     """(..., n, 3) unit vertex normals of (..., n, 3) vertices (float64).
 
     ``weighting``: ``"angle"`` (each face's unit normal times its corner angle, as pmp's
-    default) or ``"area"`` (each face's normal times its area; compiled, batched in parallel).
+    default) or ``"area"`` (each face's normal times its area); compiled, batched in parallel.
     """
     v = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
-    if weighting == "angle":
-        if v.ndim == 2:
-            return _angle_normals(v, faces)
-        flat = v.reshape(-1, *v.shape[-2:])
-        return np.stack([_angle_normals(x, faces) for x in flat]).reshape(v.shape)
-    if weighting == "area":
-        flat = np.ascontiguousarray(v.reshape(-1, *v.shape[-2:]))
-        out = np.zeros_like(flat)
-        _area_normals(flat, faces, out)
-        return out.reshape(v.shape)
-    raise ValueError(f"unknown weighting {weighting!r} (use 'angle' or 'area')")
+    if weighting not in ("angle", "area"):
+        raise ValueError(f"unknown weighting {weighting!r} (use 'angle' or 'area')")
+    flat = np.ascontiguousarray(v.reshape(-1, *v.shape[-2:]))
+    out = np.zeros_like(flat)
+    _vertex_normals(flat, faces, weighting == "angle", out)
+    return out.reshape(v.shape)
 
 
 def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

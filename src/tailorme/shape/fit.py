@@ -9,20 +9,26 @@ skin error ``mean |g_skin(z) - X|`` of the decoded sample over the 103-entry cod
   whose relative improvement is < 0.15 %; the returned code is one step past the last
   evaluated one (as the viewer returns it). Batched rows stop independently.
 * ``method="fast"`` (ours): an amortised start by the trained encoder followed by a few
-  refinement steps of the same L1 with E's vertices down-weighted (and, for a skin still
+  refinement steps of the same L1 over the skin outside E (and, for a skin still
   farther than ``extend_above_mm``, up to ``extend_steps`` more; both below). The encoder
   needs both layers: the wrap is first guessed as the skin minus the mean soft-tissue
   offsets (rotated with the local surface normal), the skin girths are measured on the scan
   itself and the lengths on the guessed wrap; the decoded wrap replaces the guess for the
   next encoder pass (6 passes: each also re-centres the scan, see below; on a decoded sample
   moved by the alignment, 3 passes left 5.3 mm outside E, 6 left 4.3 mm at the same fit
-  time, since a pass costs no backward); then ``refine_steps`` (10) Adam steps with the
-  viewer's settings and the best evaluated code is kept. On 4 test subjects of the open
-  population this gave a skin / wrap MAE of 4.3 / 3.6 mm against 5.0 / 4.5 mm for the paper's
-  procedure (early model; see ``bench/fit_edit.py`` for the shipped one).
+  time, since a pass costs no backward); then ``refine_steps`` (8) Adam steps of lr 0.2
+  (the viewer's betas and weight decay) and the best evaluated code is kept.
+
+Refinement settings (ours, measured on 8 test subjects of each population, shipped models,
+E out of the data term as below; skin outside E / wrap against the truth, mm): the viewer's
+lr 0.075 is tuned for the paper's 35 steps from z = 0; from the encoder's start 10 such steps
+were still short: 8 steps of lr 0.2 gave female open 3.28 / 3.22 (10 x 0.075 with E at 0.1:
+3.47 / 3.86), male open 3.10 / 2.98 (3.23 / 3.13), female real-v2-standing 4.39 / 3.94
+(4.44 / 4.04), male real-v2-standing 4.78 / 4.98 (4.81 / 5.07), at about half the fit time
+(below); 6 steps lost 0.05-0.08 mm outside E, lr 0.15 / 0.25 were within 0.04 mm.
 
 Extension (ours, fast method): a body far from the population (severe obesity, extreme local
-shape) is still improving after the 10 refinement steps (measured when E counted fully:
+shape) is still improving after the refinement steps (measured when E counted fully:
 mostly in E, the head and hands). Rows whose best skin error is above
 ``extend_above_mm`` (5 mm) take up to ``extend_steps`` (40) more steps from their best code
 (fresh Adam moments, the same settings), stopping when no row improved by
@@ -31,20 +37,25 @@ out-of-population bodies with 1 mm noise (``bench/out_of_population.py`` cases, 
 model, fitted as they stand) the skin error over all vertices went 11.04 -> 7.40 mm (every
 local change at +-3 SD; outside E 11.23 -> 10.42), 10.94 -> 8.08 mm (BMI 45; 12.98 -> 11.67),
 20.39 -> 16.93 mm (arms raised 20 degrees), for 22-38 more steps. Bodies the model spans
-(within 5 mm after 10 steps) are not affected.
+(within 5 mm after the refinement) are not affected.
 
 E in the data term (ours, fast method): the paper's L1 counts the vertices of E (head, hands,
 toes: about 44 % of the skin) like any other, so a fit trades the body outside E for a better
 head and hands, which the outputs never use: the wrap has no E and the scan's own head and
-hands are what a fit or an edit returns. The fast method weights E's vertices by
-:data:`FAST_E_WEIGHT` (0.1; ``e_weight`` sets it, 1 is the paper's). On 8 test subjects per
-population (the open-v1 models, on open-v1 and on real-v2-standing, which they never saw),
-weights 1 / 0.1 / 0: skin error outside E female open 3.80 / 3.44 / 3.42 mm,
-real 5.38 / - / 5.08 (0.25: 5.16); male open 3.58 / 3.23 / 3.24, real 5.33 / 4.81 / 4.77; the
-inferred wrap against the truth female open 3.14 / 2.86 / 2.85, real 4.53 / - / 4.26, male
-open 3.10 / 2.82 / 2.82, real 4.59 / 4.26 / 4.24; the skin error over every vertex (Eq. 10)
-grows (female open 3.02 / 3.29 / 3.48, male real 4.11 / 4.24 / 4.52). 0.1 reaches the
-figures of 0 and keeps the decoded head and hands nearer the scan's.
+hands are what a fit or an edit returns. The fast method's refinement weights E's vertices by
+:data:`FAST_E_WEIGHT` (0: E is left out; ``e_weight`` sets it, 1 is the paper's; the encoder
+still reads the whole scan). On 8 test subjects per population (the open-v1 models, on
+open-v1 and on real-v2-standing, which they never saw; 10 steps of lr 0.075), weights
+1 / 0.1 / 0: skin error outside E female open 3.80 / 3.44 / 3.42 mm, real 5.38 / - / 5.08
+(0.25: 5.16); male open 3.58 / 3.23 / 3.24, real 5.33 / 4.81 / 4.77; the inferred wrap
+against the truth female open 3.14 / 2.86 / 2.85, real 4.53 / - / 4.26, male open
+3.10 / 2.82 / 2.82, real 4.59 / 4.26 / 4.24; the skin error over every vertex (Eq. 10) grows
+(female open 3.02 / 3.29 / 3.48, male real 4.11 / 4.24 / 4.52). At weight 0 the decoder
+evaluates only the skin rows outside E and the rows of the coarser layers they read
+(:meth:`~tailorme.learn.network.TailorMeNet.decode_plan`; the paper's procedure skips the
+wrap's rows, an encoder pass E's): a refinement step costs 0.45 of a full decode's forward
+and backward on 2 cores. With the settings above the fast fit took 0.5 of the time of
+10 x 0.075 with E at 0.1, on 5 female test subjects in one run (2-core CPU).
 
 Translation (ours, ``translate=True``, the default): the decoder places every body where the
 population stands, so a scan already aligned to the model frame by Procrustes (turned about
@@ -80,13 +91,14 @@ from ..core.template import N_SKIN, N_WRAP
 
 METHODS = ("fast", "paper")
 #: Weight of the vertices of E in the fast method's data term (see the module notes).
-FAST_E_WEIGHT = 0.1
+FAST_E_WEIGHT = 0.0
 
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Settings of :class:`Fitter`; the Adam values are the authors' viewer's. ``max_seconds``
-    bounds the optimisation's wall time (the encoder passes included)."""
+    """Settings of :class:`Fitter`; the Adam values of the paper's procedure are the authors'
+    viewer's (the fast method's refinement takes 8 steps of lr 0.2, see the module notes).
+    ``max_seconds`` bounds the optimisation's wall time (the encoder passes included)."""
 
     method: str = "fast"
     lr: float = 0.075
@@ -96,8 +108,8 @@ class FitConfig:
     stop_degrade: float = 0.10
     stop_improve: float = 0.0015
     encoder_passes: int = 6
-    refine_steps: int = 10
-    refine_lr: float = 0.075
+    refine_steps: int = 8
+    refine_lr: float = 0.2
     refine_betas: tuple[float, float] = (0.5, 0.5)
     extend_above_mm: float = 5.0
     extend_steps: int = 40
@@ -205,23 +217,35 @@ class Fitter:
         self._cut = t.cut_to_full
         self._offset = t.mean_skin[self._cut] - t.mean_wrap
         self._mean_normals = vertex_normals(t.mean_skin, t.skin_faces)[self._cut]
-        self._outside = torch.as_tensor(t.full_to_cut >= 0, device=model.device)
+        outside = t.full_to_cut >= 0
         w = self.config.data_e_weight
-        # (23752,) vertex weights summing to 1 (None: the plain mean, bit for bit the paper's)
-        wv = np.where(t.full_to_cut >= 0, 1.0, w)
-        self._weights = None if w == 1.0 else torch.as_tensor(wv / wv.sum(), device=model.device)
+        # the skin rows of the data term (all; outside E only at weight 0: the decoder then
+        # skips E), which of them are outside E (the translation's rows) and their weights
+        # ((R,) summing to 1; None: the plain mean, bit for bit the paper's)
+        self._rows = np.flatnonzero(outside) if w == 0.0 else np.arange(N_SKIN)
+        dev = model.device
+        self._outside = torch.as_tensor(outside[self._rows], device=dev)
+        wv = np.where(outside[self._rows], 1.0, w)
+        self._weights = None if w in (0.0, 1.0) else torch.as_tensor(wv / wv.sum(), device=dev)
+        self._fit_plan = model.decode_plan(N_WRAP + self._rows)
+        # an encoder pass reads the decoded wrap and the skin outside E (its translation)
+        self._pass_rows = np.r_[np.arange(N_WRAP), N_WRAP + np.flatnonzero(outside)]
+        self._pass_plan = model.decode_plan(self._pass_rows)
 
-    def _shift(self, decoded_skin, target):
-        """(B, 1, 3) L1-optimal translation of each decoded skin onto its target: the per-axis
-        median of ``target - decoded`` outside E (zeros when ``translate`` is off)."""
+    def _shift(self, decoded_skin, target, outside=None):
+        """(B, 1, 3) L1-optimal translation of each decoded skin onto its target ((B, R, 3),
+        the same rows): the per-axis median of ``target - decoded`` over the rows
+        ``outside`` ((R,) mask of the rows outside E; None: all are; zeros when
+        ``translate`` is off)."""
         if not self.config.translate:
             return torch.zeros((len(target), 1, 3), dtype=target.dtype, device=target.device)
-        res = (target - decoded_skin)[:, self._outside]
-        return res.median(dim=1, keepdim=True).values
+        res = target - decoded_skin
+        return (res if outside is None else res[:, outside]).median(dim=1, keepdim=True).values
 
     def _data_term(self, residual: torch.Tensor) -> torch.Tensor:
-        """(B,) L1 data term of (B, 23752, 3) residuals: the mean absolute coordinate (Eq. 10)
-        with E's vertices weighted by :attr:`FitConfig.data_e_weight` (1: the paper's)."""
+        """(B,) L1 data term of (B, R, 3) residuals on the data term's rows: the mean absolute
+        coordinate (Eq. 10) with E's vertices weighted by :attr:`FitConfig.data_e_weight`
+        (1: the paper's; 0: E is not among the rows)."""
         if self._weights is None:
             return residual.abs().mean(dim=(1, 2))
         return residual.abs().mean(dim=2) @ self._weights.to(residual.dtype)
@@ -265,7 +289,8 @@ class Fitter:
                 steps[far] += n_more
                 hist = hist + h_more
         xt = self.model.decode(code).double()
-        shift = self._shift(xt[:, N_WRAP:], torch.as_tensor(target, device=xt.device))
+        tgt = torch.as_tensor(target[:, self._rows], device=xt.device)
+        shift = self._shift(xt[:, N_WRAP + self._rows], tgt, self._outside)
         x, shift = xt.cpu().numpy(), shift.cpu().numpy()
         moved = target - shift
         layers = [Layers.from_sample(s) for s in x]
@@ -281,12 +306,16 @@ class Fitter:
         girths = measure_batch(skins=target, template=t)  # exact: measured on the scans
         wraps = np.stack([self.guess_wrap(s) for s in target])
         moved = target
-        for _ in range(max(1, self.config.encoder_passes)):
+        passes = max(1, self.config.encoder_passes)
+        out = self._pass_rows[N_WRAP:] - N_WRAP
+        tgt = torch.as_tensor(target[:, out], device=self.model.device)
+        for k in range(passes):
             meas = layout.measurement_matrix({**measure_batch(wraps=wraps, template=t), **girths})
             code = self.model.encode(np.concatenate([wraps, moved], axis=1), meas)
-            x = self.model.decode(code).double()
-            tgt = torch.as_tensor(target, device=x.device)
-            moved = (tgt - self._shift(x[:, N_WRAP:], tgt)).cpu().numpy()  # next pass's scan
+            if k == passes - 1:  # the refinement decodes the last code itself
+                break
+            x = self.model.decode(code, plan=self._pass_plan).double()
+            moved = target - self._shift(x[:, N_WRAP:], tgt).cpu().numpy()  # next pass's scan
             wraps = x.cpu().numpy()[:, :N_WRAP]
         return code
 
@@ -299,7 +328,7 @@ class Fitter:
         ``extend_patience_rel`` over the last ``patience`` steps."""
         cfg, dev = self.config, self.model.device
         z = torch.tensor(z0, dtype=torch.float32, device=dev, requires_grad=True)
-        tgt = torch.as_tensor(target, dtype=torch.float32, device=dev)
+        tgt = torch.as_tensor(target[:, self._rows], dtype=torch.float32, device=dev)
         opt = LatentAdam(z, lr=lr, betas=betas, weight_decay=cfg.weight_decay)
         B = len(z0)
         best = np.full(B, 1e11)
@@ -317,9 +346,8 @@ class Fitter:
             if it and time.perf_counter() > deadline:
                 stopped = "seconds"
                 break
-            x = self.model.decode(z, grad=True)
-            skin = x[:, N_WRAP:]
-            per = self._data_term(skin + self._shift(skin.detach(), tgt) - tgt)
+            skin = self.model.decode(z, grad=True, plan=self._fit_plan)
+            per = self._data_term(skin + self._shift(skin.detach(), tgt, self._outside) - tgt)
             loss = per.detach().double().cpu().numpy()
             hist.append(float(1000 * loss.mean()))
             if progress is not None:

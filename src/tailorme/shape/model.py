@@ -136,11 +136,17 @@ class TailorMe:
         return float(self.net.m_std[self._index(name)])
 
     # network ------------------------------------------------------------------------------
-    def decode(self, code, grad: bool = False) -> torch.Tensor:
-        """(B, 103) code -> (B, 37143, 3) float32 metres (wrap rows first), on ``device``."""
+    def decode(self, code, grad: bool = False, plan=None) -> torch.Tensor:
+        """(B, 103) code -> (B, 37143, 3) float32 metres (wrap rows first), on ``device``;
+        with a plan of :meth:`decode_plan` (B, R, 3), its rows only."""
         c = code if (grad and torch.is_tensor(code)) else _as_code(code, self.n_code, self.device)
         with torch.set_grad_enabled(grad):
-            return self.net.decode(c)
+            return self.net.decode(c, plan)
+
+    def decode_plan(self, rows):
+        """A :class:`~tailorme.learn.network.DecodePlan` of sample rows ``rows`` (R,) (wrap
+        rows first, then skin rows offset by 13391); build it after :meth:`to`."""
+        return self.net.decode_plan(rows)
 
     def decode_layers(self, code) -> list[Layers]:
         """Decoded :class:`Layers` (float64) of each row of ``code``."""
