@@ -3,10 +3,10 @@
 Measures, in one run, per scan (median over the scans):
 
 * ``fit_paper_s``: the paper's / viewer's Adam procedure (z0 = 0, lr 0.075, <= 100 steps);
-* ``fit_fast_s``: ours (encoder start from a guessed wrap, 6 encoder passes, 10 refinement
+* ``fit_fast_s``: ours (encoder start from a guessed wrap, 6 encoder passes, 8 refinement
   steps, the extension for skins still above 5 mm), with both methods' skin MAE (and wrap
   MAE against the ground truth when the scans come from a population);
-* ``tradeoff`` (``--tradeoff 6x10,3x5,...``): the fast fit with other encoder passes x
+* ``tradeoff`` (``--tradeoff 6x8,3x5,...``): the fast fit with other encoder passes x
   refinement steps on the same scans: median seconds, mean skin and wrap MAE (what the
   latency goal costs in accuracy);
 * ``decode_s``: one decode of one code; ``post_s`` and each post-processing step
@@ -112,7 +112,7 @@ def scans_of(args, model, template):
 
 
 def tradeoff_rows(spec: str, model, skins, wraps) -> dict:
-    """``"6x10,3x5"`` -> per setting (encoder passes x refinement steps) of the fast fit:
+    """``"6x8,3x5"`` -> per setting (encoder passes x refinement steps) of the fast fit:
     median seconds, mean skin MAE and mean wrap MAE (mm) over the scans."""
     out = {}
     for item in filter(None, spec.split(",")):
@@ -154,7 +154,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     bad = [x for x in filter(None, a.tradeoff.split(",")) if not re.fullmatch(r"\d+[xX]\d+", x)]
     if bad:  # before the model loads and the scans are fitted
-        p.error(f"--tradeoff: {bad} are not PASSESxSTEPS (e.g. 6x10,3x5)")
+        p.error(f"--tradeoff: {bad} are not PASSESxSTEPS (e.g. 6x8,3x5)")
     load0 = os.getloadavg()[0]  # before this run's own load: how idle the machine was
     if a.threads:
         torch.set_num_threads(a.threads)

@@ -88,24 +88,31 @@ def _check_sex(sex: str) -> float:
     return GENDER[Sex.parse(sex).value]
 
 
-def anny_model(sex: str | None = None, local_changes: str = "none"):
+def anny_model(sex: str | None = None, local_changes: str = "none",
+               skinning: str | None = None):
     """The float32 Anny model, built once per process (``local_changes`` "none"/"default").
 
-    ``sex`` is only checked (it is a phenotype). The first construction on a machine builds a
-    ~1 GB cache in ``$ANNY_CACHE_DIR`` (default ``~/.cache/anny``, 60-95 s)."""
+    ``sex`` is only checked (it is a phenotype). ``skinning``: Anny's ``skinning_method``
+    (None: its default, NVIDIA Warp's LBS kernel, the fastest for batches; ``"lbs"``: a dense
+    torch LBS, the same vertices within 3e-7 m, which spares a process that skins one body
+    at a time importing and loading Warp: 0.7 s of a cold registration on 2 cores). The
+    first construction on a machine builds a ~1 GB cache in ``$ANNY_CACHE_DIR`` (default
+    ``~/.cache/anny``, 60-95 s)."""
     if sex is not None:
         _check_sex(sex)
-    if local_changes not in _MODELS:
+    key = (local_changes, skinning)
+    if key not in _MODELS:
         try:
             import anny
         except ImportError as exc:  # pragma: no cover - anny is a dependency
             raise TailorMeError(f"the Anny body model is missing ({exc}): pip install anny") \
                 from None
-        model = anny.Anny(local_changes=local_changes).to(dtype=torch.float32).eval()
+        model = anny.Anny(local_changes=local_changes, skinning_method=skinning)
+        model = model.to(dtype=torch.float32).eval()
         for p in model.parameters():
             p.requires_grad_(False)
-        _MODELS[local_changes] = model
-    return _MODELS[local_changes]
+        _MODELS[key] = model
+    return _MODELS[key]
 
 
 def posed(model, phen: dict, pose=None, local: dict | None = None, batch: int | None = None,
@@ -164,10 +171,14 @@ def reference_phenotype(sex: str, target_height: float | None = None) -> dict[st
     return dict(_REF[key])
 
 
-def _parts(model) -> dict:
-    """Vertex/face groups of the Anny mesh: components, hands, toes, eyes, mouth, teeth."""
+def _parts(model=None) -> dict:
+    """Vertex/face groups of the Anny mesh: components, hands, toes, eyes, mouth, teeth
+    (the same for every variant of the model: without ``model``, any one this process has
+    built, so that a posable body's process builds no second Anny)."""
     if "parts" in _PARTS:
         return _PARTS["parts"]
+    if model is None:
+        model = next(iter(_MODELS.values()), None) or anny_model()
     from anny.face_segmentation import get_face_segmentation_mask
     from scipy.sparse.csgraph import connected_components
 
@@ -525,7 +536,7 @@ def to_template(corr: Correspondence, anny_vertices, placement: bool = True):
     shape = tuple(anny_vertices.shape)
     if shape[-2:] != (N_ANNY, 3) or len(shape) not in (2, 3):
         raise InvalidInputError(f"expected Anny vertices (B, {N_ANNY}, 3), got {shape}")
-    F, is_t = _parts(anny_model())["faces"], _is_torch(anny_vertices)
+    F, is_t = _parts()["faces"], _is_torch(anny_vertices)
     R, t0 = placement_map(corr, placement)
     V = anny_vertices.detach().cpu().numpy() if is_t else np.asarray(anny_vertices)
     dt = V.dtype if V.dtype in (np.float32, np.float64) else np.dtype(np.float64)

@@ -165,7 +165,8 @@ class PosableBody:
         from .frontend import voxel_pick
 
         self.sex = sex
-        self.model = anny_model(local_changes="default" if local else "none")
+        # one body at a time: Anny's dense LBS (no Warp to import and load)
+        self.model = anny_model(local_changes="default" if local else "none", skinning="lbs")
         self.corr = correspondence(template, sex)
         self.rig = pose_rig(template, sex, self.model)
         m = self.model
