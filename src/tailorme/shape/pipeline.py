@@ -32,7 +32,7 @@ import numpy as np
 from .edit import EditConfig, Editor, EditRequest, body_regions
 from .fit import FitConfig, Fitter
 from ..core.layers import Layers
-from ..core.measure import measure
+from ..core.measure import measure, measure_wrap
 from .post import PostConfig, PostProcessor, PostResult
 
 #: Mean skin error outside E (mm, Eq. 10 over those vertices) above which a fit is poor.
@@ -92,7 +92,8 @@ class Outcome:
 
     post: PostResult
     code: np.ndarray
-    before: dict                      # measurements (m) of the input / fit
+    before: dict                      # measurements (m) of the input (edit: the fit as
+                                      # ``fit`` exports it, its wrap resolved)
     after: dict                       # measurements (m) of the output layers
     skin_mae_mm: float | None = None  # fit error (Eq. 10) against the scan
     edit_errors_mm: dict = field(default_factory=dict)
@@ -271,19 +272,25 @@ class Pipeline:
         ed = self.editor(res.code[0], request, scan=res.target[0], stitch_head=False)
         t2 = time.perf_counter()
         say("post")
-        side, layers = self._side(request), ed.layers
-        if side == "skin":
-            # the fit's own crossings (its decoded wrap through the scan) resolved first, on
-            # the wrap side as after a fit, and the edit's wrap change added: the skin side
-            # then meets only what the edit made. Waist -5 cm on five scans: the skin-side
-            # resolve took 1.5-2.2 s and left crossings on four (fixed by the fallback).
-            base = res.layers[0].wrap
-            fixed = self.post.resolver.resolve_wrap(res.target[0], base)[0]
-            layers = Layers(layers.wrap + (fixed - base), layers.skin)
+        side = self._side(request)
+        # the fit's own crossings (its decoded wrap through the scan) resolved first, on the
+        # wrap side as after a fit, and the edit's wrap change added: post-processing then
+        # meets only what the edit made, and ``before`` is measured on the wrap that ``fit``
+        # exports. Resolving moves the joint rings at the wrists and ankles: measured on the
+        # unresolved wrap, the demo's arms -38 mm came out -35.8 mm (-36.8 against this).
+        # On the skin side, waist -5 cm on five scans, resolving the fit's crossings there
+        # took 1.5-2.2 s and left crossings on four (fixed by the fallback).
+        base = res.layers[0].wrap
+        fixed = self.post.resolver.resolve_wrap(res.target[0], base)[0]
+        layers = Layers(ed.layers.wrap + (fixed - base), ed.layers.skin)
         scan = res.target[0] if u is None else np.asarray(skin, dtype=np.float64)
         edited = self._in_scan_pose(layers, res, u)
         decoded = self._in_scan_pose(res.layers[0], res, u)
-        before = ed.before if u is None else measure(Layers(decoded.wrap, scan), self.template)
+        if u is None:
+            before = {**ed.before, **measure_wrap(fixed, self.template)}
+        else:
+            resolved = self._in_scan_pose(Layers(fixed, res.layers[0].skin), res, u)
+            before = measure(Layers(resolved.wrap, scan), self.template)
         post = self.post(edited, scan=scan, resolve=side)
         t3 = time.perf_counter()
         notes = _fit_notes(res, self.fit_config, u)
