@@ -187,6 +187,22 @@ def test_local_changes_map(corr, template):
     assert np.linalg.norm(skins[1] - skins[0], axis=1).max() > 0.005
 
 
+def test_rest_model_is_the_forward_pass_rest_shape():
+    """rest_model skips posing and skinning; its rest vertices and bone poses are the
+    forward pass's, bit for bit, with phenotypes and local changes batched."""
+    model = C.anny_model(local_changes="default", skinning="lbs")
+    phen = {"gender": [0.0, 1.0, 0.3], "weight": [0.2, 0.9, 0.5], "height": 0.6}
+    local = {"measure-waist-circ-incr": [0.0, 0.7, -0.4], "hip-waist-up": 0.3}
+    with torch.no_grad():
+        out = C.posed(model, phen, None, local, batch=3, outputs=True)
+        v, bp = C.rest_model(model, phen, local, batch=3)
+    assert v.shape == (3, C.N_ANNY, 3) and bp.shape == (3, 104, 4, 4)
+    assert torch.equal(v, out["rest_vertices"]) and torch.equal(bp, out["rest_bone_poses"])
+    assert (v[1] - v[0]).abs().max() > 0.01     # the rows differ: the batch is not broadcast
+    with pytest.raises(C.InvalidInputError, match="unknown Anny phenotype"):
+        C.rest_model(model, {"wieght": 0.5})
+
+
 @pytest.mark.slow
 def test_female_correspondence(template):
     c = C.correspondence(template, "female", cache_dir=CACHE)

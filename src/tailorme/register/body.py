@@ -37,7 +37,7 @@ import torch
 from ..core.template import Template
 from ..mesh.geometry import vertex_normals
 from ..population.correspondence import (N_ANNY, anny_model, anny_to_template, correspondence,
-                                         posed, reference_phenotype)
+                                         posed, reference_phenotype, rest_model)
 from ..population.pose import pose_rig
 from .losses import ScanPoints, chamfer, floor_centre, normal_equations, rigid_icp
 
@@ -215,17 +215,23 @@ class PosableBody:
             out.update({lb: shape[k] for lb in self.params[k].labels})
         return out
 
-    def _call(self, rows: list[dict], pose=None):
+    def _inputs(self, rows: list[dict]):
         vals = [self.anny_values(r) for r in rows]
         phen = {k: [v[k] for v in vals] for k in PHENOTYPES}
-        local = {k: [v[k] for v in vals] for k in vals[0] if k not in PHENOTYPES}
+        return phen, {k: [v[k] for v in vals] for k in vals[0] if k not in PHENOTYPES} or None
+
+    def rest_batch(self, rows: list[dict]):
+        """Rest vertices (B, n, 3) and bone poses (B, 104, 4, 4) (float32) of the shapes
+        ``rows`` (B dicts), by Anny's rest model (no posing or skinning)."""
+        phen, local = self._inputs(rows)
         with torch.no_grad():
-            return posed(self.model, phen, pose, local or None, batch=len(rows), outputs=True)
+            v, bp = rest_model(self.model, phen, local, batch=len(rows))
+        return v.float(), bp.float()
 
     def rest(self, shape: dict):
         """Rest vertices (n, 3) and bone poses (104, 4, 4) (float32) of ``shape``."""
-        out = self._call([shape])
-        return out["rest_vertices"][0].float(), out["rest_bone_poses"][0].float()
+        v, bp = self.rest_batch([shape])
+        return v[0], bp[0]
 
     def local_tables(self, shape: dict, step: float = 0.05):
         """Per local change, the rest vertices' and bone poses' change per unit on its
@@ -237,8 +243,7 @@ class PosableBody:
             return torch.zeros(2, 0, N_ANNY, 3), torch.zeros(2, 0, 104, 4, 4)
         base = {k: (0.0 if k in self.local else shape[k]) for k in self.params}
         rows = [base] + [dict(base, **{k: sgn * step}) for sgn in (1, -1) for k in self.local]
-        out = self._call(rows)
-        v, bp = out["rest_vertices"].float(), out["rest_bone_poses"].float()
+        v, bp = self.rest_batch(rows)
         L = len(self.local)
         return (((v[1:] - v[:1]) / step).reshape(2, L, -1, 3),
                 ((bp[1:] - bp[:1]) / step).reshape(2, L, 104, 4, 4))
@@ -252,8 +257,7 @@ class PosableBody:
             h = step if base[k] + step <= self.params[k].bounds[1] else -step
             rows.append(dict(base, **{k: base[k] + h}))
             steps.append(h)
-        out = self._call(rows)
-        v, bp = out["rest_vertices"].float(), out["rest_bone_poses"].float()
+        v, bp = self.rest_batch(rows)
         h = torch.tensor(steps)[:, None, None]
         return v[0], (v[1:] - v[:1]) / h, bp[0], (bp[1:] - bp[:1]) / h[..., None]
 
@@ -321,8 +325,9 @@ class PosableBody:
 
     def exact(self, shape: dict, pose: torch.Tensor):
         """Anny's own forward pass: (vertices (n, 3) float64, bone transforms (104, 4, 4))."""
-        out = self._call([shape], pose)
+        phen, local = self._inputs([shape])
         with torch.no_grad():
+            out = posed(self.model, phen, pose, local, batch=1, outputs=True)
             T, _ = self.model.get_bone_transforms(pose, out["rest_bone_poses"])
         return out["vertices"][0].double().numpy(), T[0].double()
 
@@ -376,10 +381,10 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
     if SHAPE_GRID:
         rows = [dict(shape, weight=w, muscle=m, proportions=q) for w in SHAPE_GRID
                 for m in SHAPE_GRID for q in SHAPE_GRID]
-        out = body._call(rows)
+        grid_v, grid_bp = body.rest_batch(rows)
         with torch.no_grad():
-            V = body.batch(rv.repeat(len(rows), 1, 1), out["rest_vertices"][:, ids].float(),
-                           out["rest_bone_poses"].float(), ids).double().numpy()
+            V = body.batch(rv.repeat(len(rows), 1, 1), grid_v[:, ids], grid_bp,
+                           ids).double().numpy()
         sc = []
         for v in V:
             Xv = anny_to_template(v) @ R0.T

@@ -121,9 +121,9 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
         return flat.reshape(-1, P, 3).transpose(1, 0, 2)
 
     # start: Procrustes of the reference body onto the skin
-    v0 = body.rest(shape)[0][ids]
+    v0, bp0 = body.rest(shape)
     with torch.no_grad():
-        V = body.skin(v0, body.rest(shape)[1], body.pose_tensor(rv), ids)[0]
+        V = body.skin(v0[ids], bp0, body.pose_tensor(rv), ids)[0]
     X0 = anny_to_template(points(V.double().numpy()))
     a, b = X0 - X0.mean(0), y - y.mean(0)
     U_, _, Wt = np.linalg.svd(a.T @ b)
