@@ -311,6 +311,22 @@ def test_posable_body_soles_are_both_feet_facing_down(template):
 # unposing a skin already in template topology (issue 11 item 3)
 
 
+def test_pose_fit_finds_a_heavy_little_muscled_body(template):
+    """Synthetic body 0 (weight 0.83, muscle 0.21, arms raised 45 degrees) is an Anny body the
+    posable body can be: from the reference body alone the fit settled at muscle 0.54 and
+    weight 1.0, 5.3 mm from the skin, the unposed legs 8.7 mm off; the build grid finds it."""
+    from tailorme.register.body import posable_body
+    from tailorme.register.unpose import fit_pose_to_skin, standing_map
+
+    s = synthetic_scan(template, "female", 0, yaw_deg=0.0, arm_abduction_deg=45.0)
+    fit = fit_pose_to_skin(posable_body(template, "female"), s.truth_posed, template)
+    assert fit.report["mean_distance_mm_per_step"][-1] < 0.5, fit.report
+    assert abs(fit.shape["muscle"] - 0.21) < 0.05 and abs(fit.shape["weight"] - 0.83) < 0.05
+    d = standing_map(posable_body(template, "female"), fit).to_standing(s.truth_posed) - s.truth
+    d -= d.mean(0)   # the standing skin is placed as the population's (its frame, not its place)
+    assert np.linalg.norm(d, axis=1)[~template.excluded_mask].mean() < 0.0005
+
+
 def test_unpose_skin_removes_the_arm_pose_and_inverts(template):
     from tailorme.core.align import align_skin
     from tailorme.register.unpose import unpose_skin

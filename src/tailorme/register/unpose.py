@@ -25,8 +25,9 @@ from ..core.template import Template
 from ..mesh.geometry import vertex_normals
 from ..population.correspondence import (anny_to_template, placement_map, template_to_anny,
                                          to_template)
-from .body import (LOCAL_PRIOR, PHEN_PRIOR, PHENOTYPES, POSE_PRIOR, BodyFit, PosableBody,
-                   group_angles_deg, posable_body, rotvec_matrix, unpose_matrices)
+from .body import (LOCAL_PRIOR, PHEN_PRIOR, PHENOTYPES, POSE_PRIOR, SHAPE_GRID, BodyFit,
+                   PosableBody, group_angles_deg, posable_body, rotvec_matrix,
+                   unpose_matrices)
 from .losses import skew
 
 #: Gauss-Newton steps of :func:`fit_pose_to_skin`.
@@ -35,6 +36,17 @@ POSE_STEPS = 10
 POSE_TOL = 5e-5
 #: Template vertices the pose fit uses: one per this voxel edge (m).
 POSE_VOXEL = 0.02
+#: The pose fit's runs, each the Gauss-Newton steps with the build grid over weight, muscle
+#: and proportions (:data:`~.body.SHAPE_GRID`) tried at the pose reached before the steps
+#: named, the nearest body kept; the run ending nearest the skin is kept. From the reference
+#: body alone a heavy, little-muscled person settled at muscle 0.54 and weight 1.0 (the
+#: bound) instead of 0.21 / 0.83, 5.3 mm from the skin, the legs unposed 8.7 mm off the
+#: truth. On 8 synthetic Anny bodies (arms raised 45 degrees) the final mean distance was
+#: 3.08 mm without the grid, 1.98 with it at step 3, 0.45 at steps 1 and 3 (one body caught
+#: at 2.51 mm, which the grid at step 3 alone fits to 0.12); both runs: 0.15 mm, every body.
+POSE_GRIDS = ((3,), (1, 3))
+#: Values of weight, muscle and proportions in the pose fit's build grid (all combinations).
+POSE_SHAPE_GRID = SHAPE_GRID
 #: Largest change per step (rotation rad, translation m, phenotype, local change): the
 #: registration's :data:`~.body.MAX_STEP` with 2.5x / 2x the shape steps. The known
 #: correspondence makes the shape nearly linear here, and from the reference body the
@@ -143,65 +155,93 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
     # local changes: Anny blends one target per side, so each is linear on either side
     lt_v, lt_p = body.local_tables(shape)
     lt_v = lt_v[:, :, ids]
-    history, best, scale = [], None, 1.0
-    for _ in range(steps):
-        # the shape is linearised at every step (exact: Anny's phenotypes blend between
-        # anchor shapes, a linear model drifts), so a step that made it worse can be undone
-        v_ph, dV_ph, bp_ph, dP_ph = body.linearise(shape)
-        c = np.array([shape[k] for k in body.local])
-        side = torch.from_numpy((c >= 0).astype(np.float32))
-        dV = torch.cat([dV_ph[:, ids], side[:, None, None] * lt_v[0]
-                        - (1 - side)[:, None, None] * lt_v[1]])
-        dP = torch.cat([dP_ph, side[:, None, None, None] * lt_p[0]
-                        - (1 - side)[:, None, None, None] * lt_p[1]])
-        with torch.no_grad():
-            V, J = body.jacobian(rv, (v_ph[ids], dV, bp_ph, dP), torch.zeros(m), ids)
-        X = anny_to_template(points(V.double().numpy())) @ R.T + t      # (s, 3)
-        Jx = anny_to_template(points(J.double().numpy())) @ R.T          # (P, s, 3)
-        r = X - y
-        dist = float(np.linalg.norm(r, axis=1).mean())
-        history.append(round(1000 * dist, 3))
-        if best is None or dist <= best[0]:  # (equal: the best again, after a step back)
-            if best is not None and dist < best[0]:
-                scale = min(1.0, 1.5 * scale)
-            settled = best is not None and best[0] - dist < POSE_TOL
-            best = (dist, R.copy(), t.copy(), rv.clone(), dict(shape))
-            if settled:  # converged: a further step moves it by less than 0.05 mm
-                break
-        else:  # the step made it worse: back to the best, half the step
-            _, R, t, rv, shape = best
-            R, t, rv, shape, scale = R.copy(), t.copy(), rv.clone(), dict(shape), 0.5 * scale
-            continue
-        q = X - X.mean(0)
-        Jp = np.empty((len(X), 3, 6 + len(Jx)))
-        Jp[:, :, :3], Jp[:, :, 3:6] = -skew(q), np.eye(3)
-        Jp[:, :, 6:] = Jx.transpose(1, 2, 0)
-        Jf = Jp.reshape(-1, Jp.shape[2]) / np.sqrt(len(X))
-        H, g = Jf.T @ Jf, Jf.T @ (r.reshape(-1) / np.sqrt(len(X)))
-        now = np.array([shape[k] for k in names])
-        reg = np.r_[np.zeros(6), stiff, sh_prior]
-        g = g + reg * np.r_[np.zeros(6), rv.numpy().ravel(), now - ref]
-        H = H + np.diag(reg)
-        delta = np.linalg.solve(H + 1e-4 * np.diag(np.diag(H)) + 1e-12 * np.eye(len(H)), -g)
-        delta = delta / max(1.0, float(np.max(np.abs(delta) / (scale * trust))))
-        ctr = X.mean(0)
-        Q = rotvec_matrix(torch.from_numpy(delta[:3])).numpy()
-        R, t = Q @ R, Q @ (t - ctr) + ctr + delta[3:6]
-        rv = rv + torch.from_numpy(delta[6:6 + k3]).float().reshape(rv.shape)
-        new = np.clip(now + delta[6 + k3:], lo, hi)
-        shape.update({k: float(new[i]) for i, k in enumerate(names)})
-    _, R, t, rv, shape = best  # the steps' best (the last one may have overshot)
+
+    def descend(grid_at, R, t, rv, shape):
+        """At most ``steps`` Gauss-Newton steps from (R, t, rv, shape), the build grid tried
+        before the steps ``grid_at``: (the best (distance, R, t, rv, shape), mm per step)."""
+        history, best, scale, backed = [], None, 1.0, False
+        for it in range(steps):
+            if it in grid_at and not backed:
+                shape = _best_build(body, shape, rv, R, t, ids, points, y)
+            # the shape is linearised at every step (exact: Anny's phenotypes blend between
+            # anchor shapes, a linear model drifts), so a step that made it worse can be undone
+            v_ph, dV_ph, bp_ph, dP_ph = body.linearise(shape)
+            c = np.array([shape[k] for k in body.local])
+            side = torch.from_numpy((c >= 0).astype(np.float32))
+            dV = torch.cat([dV_ph[:, ids], side[:, None, None] * lt_v[0]
+                            - (1 - side)[:, None, None] * lt_v[1]])
+            dP = torch.cat([dP_ph, side[:, None, None, None] * lt_p[0]
+                            - (1 - side)[:, None, None, None] * lt_p[1]])
+            with torch.no_grad():
+                V, J = body.jacobian(rv, (v_ph[ids], dV, bp_ph, dP), torch.zeros(m), ids)
+            X = anny_to_template(points(V.double().numpy())) @ R.T + t      # (s, 3)
+            Jx = anny_to_template(points(J.double().numpy())) @ R.T          # (P, s, 3)
+            r = X - y
+            dist = float(np.linalg.norm(r, axis=1).mean())
+            history.append(round(1000 * dist, 3))
+            if best is None or dist <= best[0]:  # (equal: the best again, after a step back)
+                if best is not None and dist < best[0]:
+                    scale = min(1.0, 1.5 * scale)
+                # (not right after a step back: that re-evaluates the best, whose half step is
+                # still to be tried)
+                settled = best is not None and not backed and best[0] - dist < POSE_TOL
+                best, backed = (dist, R.copy(), t.copy(), rv.clone(), dict(shape)), False
+                if settled:  # converged: a further step moves it by less than 0.05 mm
+                    break
+            else:  # the step made it worse: back to the best, half the step
+                _, R, t, rv, shape = best
+                R, t, rv, shape, scale = R.copy(), t.copy(), rv.clone(), dict(shape), 0.5 * scale
+                backed = True
+                continue
+            q = X - X.mean(0)
+            Jp = np.empty((len(X), 3, 6 + len(Jx)))
+            Jp[:, :, :3], Jp[:, :, 3:6] = -skew(q), np.eye(3)
+            Jp[:, :, 6:] = Jx.transpose(1, 2, 0)
+            Jf = Jp.reshape(-1, Jp.shape[2]) / np.sqrt(len(X))
+            H, g = Jf.T @ Jf, Jf.T @ (r.reshape(-1) / np.sqrt(len(X)))
+            now = np.array([shape[k] for k in names])
+            reg = np.r_[np.zeros(6), stiff, sh_prior]
+            g = g + reg * np.r_[np.zeros(6), rv.numpy().ravel(), now - ref]
+            H = H + np.diag(reg)
+            delta = np.linalg.solve(H + 1e-4 * np.diag(np.diag(H)) + 1e-12 * np.eye(len(H)), -g)
+            delta = delta / max(1.0, float(np.max(np.abs(delta) / (scale * trust))))
+            ctr = X.mean(0)
+            Q = rotvec_matrix(torch.from_numpy(delta[:3])).numpy()
+            R, t = Q @ R, Q @ (t - ctr) + ctr + delta[3:6]
+            rv = rv + torch.from_numpy(delta[6:6 + k3]).float().reshape(rv.shape)
+            new = np.clip(now + delta[6 + k3:], lo, hi)
+            shape.update({k: float(new[i]) for i, k in enumerate(names)})
+        return best, history
+
+    # the steps' best (the last one may have overshot) of the run nearest the skin
+    runs = [descend(g, R, t, rv, dict(shape)) for g in POSE_GRIDS]
+    (_, R, t, rv, shape), history = min(runs, key=lambda run: run[0][0])
     pose = body.pose_tensor(rv.detach())
     V_fit, T_fit = body.exact(shape, pose)
     V_st, T_st = body.exact(shape, body.base)
     rvn = rv.double().numpy()
     angles = group_angles_deg(body.group_of, rvn)
     report = {"pose_difference_deg": angles, "mean_distance_mm_per_step": history,
+              "runs_mean_distance_mm": [round(1000 * run[0][0], 3) for run in runs],
               "shape": {k: round(v, 4) for k, v in body.anny_values(shape).items()},
               "seconds": round(time.perf_counter() - t_start, 3)}
     return BodyFit(shape=shape, rotvecs=rvn, rotation=R, translation=t, vertices=V_fit,
                    standing=V_st, pose=pose, standing_pose=body.base, transforms=T_fit,
                    standing_transforms=T_st, report=report)
+
+
+def _best_build(body: PosableBody, shape: dict, rv, R, t, ids, points, y) -> dict:
+    """``shape`` or the entry of the build grid (:data:`~.body.SHAPE_GRID` over weight,
+    muscle and proportions, the rest of ``shape`` kept) whose body in the pose ``rv`` and
+    placement (R, t) lies nearest the targets ``y`` (s, 3), by mean distance."""
+    grid = POSE_SHAPE_GRID
+    rows = [shape] + [dict(shape, weight=w, muscle=u, proportions=q) for w in grid
+                      for u in grid for q in grid]
+    v, bp = body.rest_batch(rows)
+    with torch.no_grad():
+        V = body.batch(rv.repeat(len(rows), 1, 1), v[:, ids], bp, ids).double().numpy()
+    X = anny_to_template(points(V)) @ R.T + t                            # (B, s, 3)
+    return rows[int(np.argmin(np.linalg.norm(X - y, axis=2).mean(1)))]
 
 
 @dataclass(frozen=True)
