@@ -44,7 +44,11 @@ POSE_VOXEL = 0.02
 #: truth. On 8 synthetic Anny bodies (arms raised 45 degrees) the final mean distance was
 #: 3.08 mm without the grid, 1.98 with it at step 3, 0.45 at steps 1 and 3 (one body caught
 #: at 2.51 mm, which the grid at step 3 alone fits to 0.12); both runs: 0.15 mm, every body.
+#: The price: the pose fit takes 2.4 s instead of 1.4 s on 2 cores (4 of those bodies).
 POSE_GRIDS = ((3,), (1, 3))
+#: Gauss-Newton steps the runs of :data:`POSE_GRIDS` race before the nearest goes on alone
+#: (the same bodies as racing all 10 steps, 2.4 against 2.6 s).
+POSE_RACE = 5
 #: Values of weight, muscle and proportions in the pose fit's build grid (all combinations).
 POSE_SHAPE_GRID = SHAPE_GRID
 #: Largest change per step (rotation rad, translation m, phenotype, local change): the
@@ -156,11 +160,12 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
     lt_v, lt_p = body.local_tables(shape)
     lt_v = lt_v[:, :, ids]
 
-    def descend(grid_at, R, t, rv, shape):
-        """At most ``steps`` Gauss-Newton steps from (R, t, rv, shape), the build grid tried
-        before the steps ``grid_at``: (the best (distance, R, t, rv, shape), mm per step)."""
+    def descend(grid_at, R, t, rv, shape, n):
+        """At most ``n`` Gauss-Newton steps from (R, t, rv, shape), the build grid tried
+        before the steps ``grid_at``: (the best (distance, R, t, rv, shape), mm per step,
+        whether it settled)."""
         history, best, scale, backed = [], None, 1.0, False
-        for it in range(steps):
+        for it in range(n):
             if it in grid_at and not backed:
                 shape = _best_build(body, shape, rv, R, t, ids, points, y)
             # the shape is linearised at every step (exact: Anny's phenotypes blend between
@@ -187,7 +192,7 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
                 settled = best is not None and not backed and best[0] - dist < POSE_TOL
                 best, backed = (dist, R.copy(), t.copy(), rv.clone(), dict(shape)), False
                 if settled:  # converged: a further step moves it by less than 0.05 mm
-                    break
+                    return best, history, True
             else:  # the step made it worse: back to the best, half the step
                 _, R, t, rv, shape = best
                 R, t, rv, shape, scale = R.copy(), t.copy(), rv.clone(), dict(shape), 0.5 * scale
@@ -211,18 +216,23 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
             rv = rv + torch.from_numpy(delta[6:6 + k3]).float().reshape(rv.shape)
             new = np.clip(now + delta[6 + k3:], lo, hi)
             shape.update({k: float(new[i]) for i, k in enumerate(names)})
-        return best, history
+        return best, history, False
 
-    # the steps' best (the last one may have overshot) of the run nearest the skin
-    runs = [descend(g, R, t, rv, dict(shape)) for g in POSE_GRIDS]
-    (_, R, t, rv, shape), history = min(runs, key=lambda run: run[0][0])
+    # the runs race for POSE_RACE steps; the one nearest the skin goes on (each run's best:
+    # the last step may have overshot)
+    runs = [descend(g, R, t, rv, dict(shape), min(POSE_RACE, steps)) for g in POSE_GRIDS]
+    (dist, R, t, rv, shape), history, settled = min(runs, key=lambda run: run[0][0])
+    if not settled and steps > POSE_RACE:
+        more = descend((), R, t, rv, dict(shape), steps - POSE_RACE)
+        if more[0][0] <= dist:
+            (_, R, t, rv, shape), history = more[0], history + more[1]
     pose = body.pose_tensor(rv.detach())
     V_fit, T_fit = body.exact(shape, pose)
     V_st, T_st = body.exact(shape, body.base)
     rvn = rv.double().numpy()
     angles = group_angles_deg(body.group_of, rvn)
     report = {"pose_difference_deg": angles, "mean_distance_mm_per_step": history,
-              "runs_mean_distance_mm": [round(1000 * run[0][0], 3) for run in runs],
+              "race_mean_distance_mm": [round(1000 * run[0][0], 3) for run in runs],
               "shape": {k: round(v, 4) for k, v in body.anny_values(shape).items()},
               "seconds": round(time.perf_counter() - t_start, 3)}
     return BodyFit(shape=shape, rotvecs=rvn, rotation=R, translation=t, vertices=V_fit,
