@@ -22,6 +22,9 @@ Cold columns (``tailorme fit`` run as a user runs it, a new process each time, w
 * ``cold_fit_s``: median of ``--cold-runs`` runs on the first scan with the caches warm
   (on-disk operators, numba's compiled kernels); ``cold_fit_keep_s`` the same with
   ``--pose keep`` (no pose step: what a scan that fits within 5 mm as it stands costs);
+* ``cold_fit_posed_s``: the same on a scan that takes the pose step (a synthetic Anny body
+  with its arms raised 45 degrees, ``--posed-runs``; ``posed_scan_pose_step`` says whether
+  it did and the step's seconds in the process);
 * ``first_ever_fit_s``: one run with an empty ``$TAILORME_CACHE`` and ``$NUMBA_CACHE_DIR``
   (everything built and compiled; ``--no-first-ever`` skips it);
 * ``folder_s_per_scan``: ``tailorme fit FOLDER`` on ``--folder`` scans in one call (one
@@ -54,7 +57,7 @@ from tailorme.core.template import load_template
 warnings.filterwarnings("ignore", message=".*[Ss]parse.*")
 
 GOALS = {"fit_paper_s": 2.0, "fit_fast_s": 0.5, "post_s": 0.5, "decode_s": 0.05,
-         "cold_fit_s": 5.0}
+         "cold_fit_s": 5.0, "cold_fit_posed_s": 5.0}
 
 
 def cold_runs(a, skins, template) -> dict:
@@ -90,6 +93,21 @@ def cold_runs(a, skins, template) -> dict:
     if a.pose == "standing":  # the same scan without the pose step
         out["cold_fit_keep_s"] = float(np.median([
             fit([scan, "-o", tmp / f"k{k}", "--pose", "keep"]) for k in range(a.cold_runs)]))
+    if a.pose == "standing" and a.posed_runs:
+        # a scan that takes the pose step: an Anny body (never drawn by a population) with
+        # its arms raised 45 degrees, in template topology
+        import json
+
+        from tailorme.register.synthetic import synthetic_scan
+
+        posed = synthetic_scan(template, a.sex, 0, yaw_deg=0.0, arm_abduction_deg=45.0)
+        pscan = write_mesh(tmp / "posed.ply", posed.truth_posed, template.skin_faces)
+        fit([pscan, "-o", tmp / "p", "--json", tmp / "p.json"])
+        out["cold_fit_posed_s"] = float(np.median([
+            fit([pscan, "-o", tmp / f"p{k}"]) for k in range(a.posed_runs)]))
+        doc = json.loads((tmp / "p.json").read_text())
+        out["posed_scan_pose_step"] = {"taken": "pose" in doc,
+                                       "pose_s": doc["seconds_by_step"].get("pose")}
     if a.folder:
         folder = tmp / "folder"
         for k in range(a.folder):
@@ -143,6 +161,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--json")
     p.add_argument("--cold-runs", type=int, default=3, help="tailorme fit processes timed")
+    p.add_argument("--posed-runs", type=int, default=3, help="tailorme fit processes timed on "
+                   "a scan that takes the pose step (0: none)")
     p.add_argument("--folder", type=int, default=20, help="scans in the one-call folder run "
                    "(0: none)")
     p.add_argument("--no-first-ever", dest="first_ever", action="store_false",
