@@ -71,9 +71,17 @@ def test_fast_fit_extends_only_for_skins_far_from_the_model(model, template, per
     far[head] = c + 1.4 * (far[head] - c)
     belly = np.exp(-((skin[:, 1] - 1.0) ** 2 + (skin[:, 0]) ** 2) / 0.03) * (skin[:, 2] > 0)
     far[:, 2] += 0.15 * belly
-    both = Fitter(model, FitConfig())(np.stack([skin, far]))
+    fitter, n = Fitter(model, FitConfig()), FitConfig().refine_steps
+    both = fitter(np.stack([skin, far]))
     plain = Fitter(model, FitConfig(extend_steps=0))(far)
-    n = FitConfig().refine_steps
+    # the extension added later (the pipeline's unpose) is the same fit, bit for bit
+    first = fitter(np.stack([skin, far]), extend=False)
+    assert np.array_equal(first.steps, [n, n])
+    later = fitter.extend(first, np.stack([skin, far]))
+    assert np.array_equal(later.code, both.code) and np.array_equal(later.steps, both.steps)
+    assert np.allclose(later.data_mm, both.data_mm) and later.data_mm[1] < first.data_mm[1]
+    near = fitter(skin, extend=False)
+    assert fitter.extend(near, skin) is near  # nothing far: nothing to do
     assert both.steps[0] == n and both.steps[1] > n
     assert np.allclose(both.code[0], fits["fast"].code[0], atol=5e-4)
     out = ~template.excluded_mask
@@ -338,11 +346,12 @@ def test_soft_tissue_edit_resolves_the_fit_first(model, template):
 
 
 @pytest.mark.slow
-def test_unposing_removes_an_arm_pose_difference(model):
+def test_unposing_removes_an_arm_pose_difference(model, monkeypatch):
     """Arms 20 degrees wider than the population's: fitted as they stand the arms are cm off;
     fitted in the standing pose and put back (``unpose``) the error outside E halves."""
     from tailorme.population.anny import AnnyPopulation, PopulationConfig, sample_parameters
     from tailorme.population.pose import pose_names
+    from tailorme.shape import pipeline
     from tailorme.shape.pipeline import Pipeline
 
     t = model.template
@@ -362,3 +371,12 @@ def test_unposing_removes_an_arm_pose_difference(model):
     near = Pipeline(model, unpose=True, unpose_above_mm=1e3).fit(skin)
     assert near.pose["chosen"] == "keep" and "pose" not in near.seconds
     assert near.fit_errors_mm == keep.fit_errors_mm
+    # the fit as it stands extended before the pick, as it was before KEEP_EXTENSION_BELOW:
+    # the same pick, its error that of the plain pipeline's fit
+    monkeypatch.setattr(pipeline, "KEEP_EXTENSION_BELOW", 0.0)
+    first = Pipeline(model, unpose=True).fit(skin)
+    err = first.pose["fit_error_outside_e_mm"]
+    assert first.pose["keep_extended"] and first.pose["chosen"] == standing.pose["chosen"]
+    assert err["keep"] == keep.fit_errors_mm["outside_e"]
+    assert err["keep"] <= standing.pose["fit_error_outside_e_mm"]["keep"]
+    assert err["standing"] == standing.pose["fit_error_outside_e_mm"]["standing"]

@@ -158,6 +158,9 @@ class FitResult:
     #: ``None`` when the fit's own rule ended it; ``"steps"`` (the paper method's
     #: ``max_steps`` reached with rows still improving) or ``"seconds"`` (``max_seconds``)
     stopped: str | None = None
+    #: (B,) the fast method's best data term (mm: the L1 outside E at the default weight);
+    #: None for the paper's procedure
+    data_mm: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.code)
@@ -265,11 +268,13 @@ class Fitter:
         return skin[self._cut] - rot
 
     # fitting -------------------------------------------------------------------------------
-    def __call__(self, skins, progress=None) -> FitResult:
-        """Fit (B, 23752, 3) (or one (23752, 3)) skins in metres."""
+    def __call__(self, skins, progress=None, extend: bool = True) -> FitResult:
+        """Fit (B, 23752, 3) (or one (23752, 3)) skins in metres. ``extend=False`` (fast
+        method) leaves the extension out; :meth:`extend` adds it later, to the same result."""
         target = _targets(skins)
         cfg, t0 = self.config, time.perf_counter()
         deadline = t0 + cfg.max_seconds
+        loss = None
         if cfg.method == "paper":
             z0 = np.zeros((len(target), self.model.n_code))
             code, steps, hist, stopped = self._adam(z0, target, cfg.lr, cfg.betas, cfg.max_steps,
@@ -279,15 +284,45 @@ class Fitter:
             code, steps, hist, stopped, loss = self._adam(
                 z0, target, cfg.refine_lr, cfg.refine_betas, cfg.refine_steps, False, deadline,
                 progress)
-            far = np.flatnonzero(1000.0 * loss > cfg.extend_above_mm)
-            if len(far) and cfg.extend_steps and stopped is None:
-                more, n_more, h_more, stopped, loss_more = self._adam(
-                    code[far], target[far], cfg.refine_lr, cfg.refine_betas, cfg.extend_steps,
-                    False, deadline, progress, patience=cfg.extend_patience)
-                better = loss_more < loss[far]
-                code[far[better]] = more[better]
-                steps[far] += n_more
-                hist = hist + h_more
+            if extend:
+                code, steps, hist, stopped, loss = self._extend(code, target, loss, steps, hist,
+                                                                stopped, deadline, progress)
+        return self._result(code, target, steps, time.perf_counter() - t0, hist, stopped, loss)
+
+    def extend(self, res: FitResult, skins, progress=None) -> FitResult:
+        """``res`` (a fast fit of ``skins`` made with ``extend=False``) with the extension's
+        steps for its rows farther than ``extend_above_mm``: the result ``self(skins)`` would
+        have given (``res`` itself when no row is that far or the method is the paper's)."""
+        if res.data_mm is None or not (res.data_mm > self.config.extend_above_mm).any() \
+                or not self.config.extend_steps or res.stopped is not None:
+            return res
+        target, t0 = _targets(skins), time.perf_counter()
+        deadline = t0 + max(self.config.max_seconds - res.seconds, 0.0)
+        code, steps, hist, stopped, loss = self._extend(
+            res.code.copy(), target, res.data_mm / 1000.0, res.steps.copy(), list(res.history),
+            None, deadline, progress)
+        return self._result(code, target, steps, res.seconds + time.perf_counter() - t0, hist,
+                            stopped, loss)
+
+    def _extend(self, code, target, loss, steps, hist, stopped, deadline, progress):
+        """The extension (module notes) of the rows whose best loss ``loss`` (B,) m is above
+        ``extend_above_mm``; the arguments and the result as :meth:`_adam`'s."""
+        cfg = self.config
+        far = np.flatnonzero(1000.0 * loss > cfg.extend_above_mm)
+        if len(far) and cfg.extend_steps and stopped is None:
+            more, n_more, h_more, stopped, loss_more = self._adam(
+                code[far], target[far], cfg.refine_lr, cfg.refine_betas, cfg.extend_steps,
+                False, deadline, progress, patience=cfg.extend_patience)
+            better = loss_more < loss[far]
+            code[far[better]] = more[better]
+            loss = loss.copy()
+            loss[far[better]] = loss_more[better]
+            steps[far] += n_more
+            hist = hist + h_more
+        return code, steps, hist, stopped, loss
+
+    def _result(self, code, target, steps, seconds, hist, stopped, loss) -> FitResult:
+        """The :class:`FitResult` of codes (B, 103) fitted to ``target`` (B, 23752, 3)."""
         xt = self.model.decode(code).double()
         tgt = torch.as_tensor(target[:, self._rows], device=xt.device)
         shift = self._shift(xt[:, N_WRAP + self._rows], tgt, self._outside)
@@ -295,8 +330,8 @@ class Fitter:
         moved = target - shift
         layers = [Layers.from_sample(s) for s in x]
         return FitResult(code, layers, moved, skin_mae_mm(x[:, N_WRAP:], moved), steps,
-                         time.perf_counter() - t0, cfg.method, hist, translation=shift[:, 0],
-                         stopped=stopped)
+                         seconds, self.config.method, hist, translation=shift[:, 0],
+                         stopped=stopped, data_mm=None if loss is None else 1000.0 * loss)
 
     def amortised_start(self, target: np.ndarray) -> np.ndarray:
         """(B, 103) encoder codes of the skins (with guessed, then decoded, wraps)."""

@@ -45,6 +45,14 @@ MAX_FIT_ERROR_MM = 10.0
 #: -> 5.3 mm for the one above; where the pose differs it matters (arms +-20 degrees:
 #: 9.9-11.5 mm as they stand, 3.9-4.5 mm standing).
 UNPOSE_ABOVE_MM = 5.0
+#: ``unpose``: the fit as it stands takes :class:`~tailorme.shape.fit.Fitter`'s extension (up
+#: to 40 steps, 0.2-1.0 s) only where the standing fit's error is not below this fraction of
+#: its error before the extension. Measured on 24 bodies (both sexes: arms raised 45 degrees,
+#: arms +-20 degrees, BMI 45, every local change at +-3 SD, the mean skin, ages 70-85) the
+#: extension cut that error by 0-49 % (worst: 21.3 -> 10.8 mm), so below 0.45 it cannot turn
+#: the pick; the picks were those of extending first in all 24 (22 took the pose step, 15
+#: of them skipped the extension).
+KEEP_EXTENSION_BELOW = 0.45
 #: Codes drawn at a time by :meth:`Pipeline.samples`; the first block is exactly
 #: ``model.sample(min(n, block), seed)``.
 SAMPLE_BLOCK = 256
@@ -200,13 +208,19 @@ class Pipeline:
         With ``unpose`` the scan is fitted both as it stands and in the standing pose, and the
         fit with the lower mean skin error outside E (in the scan's pose, the fit's own L1
         objective) is kept: the pose fit can mistake shape the model lacks (a severely obese
-        body, extreme local shape) for pose, and then the plain fit is the better one."""
+        body, extreme local shape) for pose, and then the plain fit is the better one. The
+        fit as it stands is first made without the fast method's extension, which it takes
+        where it skips the pose step or where the standing fit is not far the better
+        (:data:`KEEP_EXTENSION_BELOW`; ``keep_extended`` in the report)."""
         say("fit")
-        keep = self.fitter(skin)
         if not (self.unpose if unpose is None else unpose):
-            return keep, None, 0.0, None
+            return self.fitter(skin), None, 0.0, None
+        # the extension (Fitter) of the fit as it stands waits for the pose step's outcome
+        keep = self.fitter(skin, extend=False)
         kept = fit_errors_mm(keep.layers[0].skin, keep.target[0], self.template)["outside_e"]
         if kept <= self.unpose_above_mm:
+            keep = self.fitter.extend(keep, skin)
+            kept = fit_errors_mm(keep.layers[0].skin, keep.target[0], self.template)["outside_e"]
             return keep, None, 0.0, {"chosen": "keep", "fit_error_outside_e_mm": {"keep": kept},
                                      "skipped": f"the fit as it stands is within "
                                                 f"{self.unpose_above_mm:g} mm outside E"}
@@ -222,8 +236,14 @@ class Pipeline:
                "standing": fit_errors_mm(self._in_scan_pose(standing.layers[0], standing,
                                                             u).skin,
                                          skin, self.template)["outside_e"]}
+        extended = err["standing"] >= KEEP_EXTENSION_BELOW * kept
+        if extended:  # the extension might make the fit as it stands the better one
+            keep = self.fitter.extend(keep, skin)
+            err["keep"] = fit_errors_mm(keep.layers[0].skin, keep.target[0],
+                                        self.template)["outside_e"]
         pick = "standing" if err["standing"] < err["keep"] else "keep"
-        report = {**u.report, "chosen": pick, "fit_error_outside_e_mm": err}
+        report = {**u.report, "chosen": pick, "fit_error_outside_e_mm": err,
+                  "keep_extended": bool(extended)}
         return (standing, u, pose_s, report) if pick == "standing" else (keep, None, pose_s,
                                                                           report)
 
