@@ -201,6 +201,13 @@ def test_rest_model_is_the_forward_pass_rest_shape():
     assert (v[1] - v[0]).abs().max() > 0.01     # the rows differ: the batch is not broadcast
     with pytest.raises(C.InvalidInputError, match="unknown Anny phenotype"):
         C.rest_model(model, {"wieght": 0.5})
+    # the view of a few vertices: those rest vertices (float rounding of the shorter blend),
+    # the same bone poses, and the model itself untouched
+    ids = np.array([5, 17, 4000, 13717, 17])
+    sv, sbp = C.rest_model(C.vertex_subset(model, ids), phen, local, batch=3)
+    assert sv.shape == (3, 5, 3) and torch.allclose(sv, v[:, ids], atol=1e-6, rtol=0)
+    assert torch.equal(sbp, bp)
+    assert torch.equal(C.rest_model(model, phen, local, batch=3)[0], v)
 
 
 @pytest.mark.slow

@@ -157,6 +157,25 @@ def rest_model(model, phen: dict, local: dict | None = None, batch: int | None =
     return out["rest_vertices"], out["rest_bone_poses"]
 
 
+def vertex_subset(model, ids: np.ndarray):
+    """A view of the Anny ``model`` whose rest vertices are only ``ids`` (k,), for
+    :func:`rest_model` (its rest vertices (B, k, 3), the bone poses unchanged: Anny blends
+    them from their own targets). Why: a pose fit reads a few thousand of the 13,718 vertices,
+    and blending all of them (644 targets) was half of a rest model's time. The view shares
+    every tensor but the two restricted ones; it is for :func:`rest_model` only (posing or
+    moving it is undefined)."""
+    import copy
+
+    idx = torch.as_tensor(np.asarray(ids, dtype=np.int64))
+    view = copy.copy(model)
+    # instance attributes shadow the module's buffers of these names, and leave the model's
+    # own buffers untouched (setting them through the module would write into the buffer
+    # table the copy shares)
+    object.__setattr__(view, "template_vertices", model.template_vertices[idx])
+    object.__setattr__(view, "blendshapes", model.blendshapes[:, idx].contiguous())
+    return view
+
+
 def reference_phenotype(sex: str, target_height: float | None = None) -> dict[str, float]:
     """Adult reference: gender 0 (male) / 1 (female), age 0.8, muscle, weight, proportions 0.5,
     and the height phenotype making the body ``target_height`` m tall (default: the mean, 1.648)."""

@@ -37,7 +37,8 @@ import torch
 from ..core.template import Template
 from ..mesh.geometry import vertex_normals
 from ..population.correspondence import (N_ANNY, anny_model, anny_to_template, correspondence,
-                                         posed, reference_phenotype, rest_model)
+                                         posed, reference_phenotype, rest_model,
+                                         vertex_subset)
 from ..population.pose import pose_rig
 from .losses import ScanPoints, chamfer, floor_centre, normal_equations, rigid_icp
 
@@ -165,6 +166,7 @@ class PosableBody:
         from .frontend import voxel_pick
 
         self.sex = sex
+        self._subset = None  # (ids' bytes, the Anny view of those rest vertices)
         # one body at a time: Anny's dense LBS (no Warp to import and load)
         self.model = anny_model(local_changes="default" if local else "none", skinning="lbs")
         self.corr = correspondence(template, sex)
@@ -220,44 +222,57 @@ class PosableBody:
         phen = {k: [v[k] for v in vals] for k in PHENOTYPES}
         return phen, {k: [v[k] for v in vals] for k in vals[0] if k not in PHENOTYPES} or None
 
-    def rest_batch(self, rows: list[dict]):
+    def rest_batch(self, rows: list[dict], ids: np.ndarray | None = None):
         """Rest vertices (B, n, 3) and bone poses (B, 104, 4, 4) (float32) of the shapes
-        ``rows`` (B dicts), by Anny's rest model (no posing or skinning)."""
+        ``rows`` (B dicts), by Anny's rest model (no posing or skinning); with ``ids`` (k,)
+        only those vertices ((B, k, 3), :func:`~tailorme.population.correspondence.vertex_subset`)."""
         phen, local = self._inputs(rows)
         with torch.no_grad():
-            v, bp = rest_model(self.model, phen, local, batch=len(rows))
+            v, bp = rest_model(self.model if ids is None else self.subset(ids), phen, local,
+                               batch=len(rows))
         return v.float(), bp.float()
 
-    def rest(self, shape: dict):
-        """Rest vertices (n, 3) and bone poses (104, 4, 4) (float32) of ``shape``."""
-        v, bp = self.rest_batch([shape])
+    def subset(self, ids: np.ndarray):
+        """The Anny view of the rest vertices ``ids`` (the last one asked for is kept)."""
+        key = np.asarray(ids, dtype=np.int64).tobytes()
+        if self._subset is None or self._subset[0] != key:
+            self._subset = (key, vertex_subset(self.model, ids))
+        return self._subset[1]
+
+    def rest(self, shape: dict, ids: np.ndarray | None = None):
+        """Rest vertices (n, 3) (or ``ids``' (k, 3)) and bone poses (104, 4, 4) (float32) of
+        ``shape``."""
+        v, bp = self.rest_batch([shape], ids)
         return v[0], bp[0]
 
-    def local_tables(self, shape: dict, step: float = 0.05):
+    def local_tables(self, shape: dict, step: float = 0.05, ids: np.ndarray | None = None):
         """Per local change, the rest vertices' and bone poses' change per unit on its
         increase side and per unit on its decrease side ((2, L, n, 3), (2, L, 104, 4, 4)), at
         the phenotypes of ``shape``. Anny blends one target per side, so a local change is
         linear on each side; for the vertices the targets do not depend on the phenotypes
-        (measured: 1e-6 m), and the bones follow the vertices through Anny's regressors."""
+        (measured: 1e-6 m), and the bones follow the vertices through Anny's regressors.
+        ``ids``: the vertices' tables of those only ((2, L, k, 3))."""
         if not self.local:
-            return torch.zeros(2, 0, N_ANNY, 3), torch.zeros(2, 0, 104, 4, 4)
+            n = N_ANNY if ids is None else len(ids)
+            return torch.zeros(2, 0, n, 3), torch.zeros(2, 0, 104, 4, 4)
         base = {k: (0.0 if k in self.local else shape[k]) for k in self.params}
         rows = [base] + [dict(base, **{k: sgn * step}) for sgn in (1, -1) for k in self.local]
-        v, bp = self.rest_batch(rows)
+        v, bp = self.rest_batch(rows, ids)
         L = len(self.local)
         return (((v[1:] - v[:1]) / step).reshape(2, L, -1, 3),
                 ((bp[1:] - bp[:1]) / step).reshape(2, L, 104, 4, 4))
 
-    def linearise(self, shape: dict, step: float = 0.01):
+    def linearise(self, shape: dict, step: float = 0.01, ids: np.ndarray | None = None):
         """Rest vertices (n, 3) and bone poses (104, 4, 4) at ``shape`` and their one-sided
-        finite differences per unit of each phenotype ((6, n, 3), (6, 104, 4, 4))."""
+        finite differences per unit of each phenotype ((6, n, 3), (6, 104, 4, 4)); ``ids``:
+        the vertices ``ids`` only (n = k)."""
         base = dict(shape)
         rows, steps = [base], []
         for k in PHENOTYPES:
             h = step if base[k] + step <= self.params[k].bounds[1] else -step
             rows.append(dict(base, **{k: base[k] + h}))
             steps.append(h)
-        v, bp = self.rest_batch(rows)
+        v, bp = self.rest_batch(rows, ids)
         h = torch.tensor(steps)[:, None, None]
         return v[0], (v[1:] - v[:1]) / h, bp[0], (bp[1:] - bp[:1]) / h[..., None]
 
@@ -355,9 +370,9 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
     shape.update(reference_phenotype(body.sex, float(np.clip(height, 1.3, 2.1))))
     rv = torch.zeros(len(body.bones), 3)
     ids = body.fit_ids
-    rest_v, rest_bp = body.rest(shape)
+    rest_v, rest_bp = body.rest(shape, ids)
     with torch.no_grad():
-        V = body.skin(rest_v[ids], rest_bp, body.pose_tensor(rv), ids)[0]
+        V = body.skin(rest_v, rest_bp, body.pose_tensor(rv), ids)[0]
     Vt = anny_to_template(V.double().numpy())
     # facing: the front end's guess or turned around, whichever fits better after rigid ICP
     best, scores = None, {}
@@ -381,10 +396,9 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
     if SHAPE_GRID:
         rows = [dict(shape, weight=w, muscle=m, proportions=q) for w in SHAPE_GRID
                 for m in SHAPE_GRID for q in SHAPE_GRID]
-        grid_v, grid_bp = body.rest_batch(rows)
+        grid_v, grid_bp = body.rest_batch(rows, ids)
         with torch.no_grad():
-            V = body.batch(rv.repeat(len(rows), 1, 1), grid_v[:, ids], grid_bp,
-                           ids).double().numpy()
+            V = body.batch(rv.repeat(len(rows), 1, 1), grid_v, grid_bp, ids).double().numpy()
         sc = []
         for v in V:
             Xv = anny_to_template(v) @ R0.T
@@ -431,7 +445,7 @@ def _limb_splits(body, scan, coarse, shape, rv, R, t, rounds, floor, log):
                 for d in (step, -step):
                     cands.append(dict(shape, **{a: float(np.clip(shape[a] + d, -1.0, 1.0)),
                                                 b: float(np.clip(shape[b] - d, -1.0, 1.0))}))
-        tables = body.local_tables(shape)   # the candidates share the phenotypes
+        tables = body.local_tables(shape, ids=body.fit_ids)  # the candidates share them
         refits = [_gauss_newton(body, scan, coarse, c0, R, t, rounds[-SPLIT_ROUNDS:], floor,
                                 None, rv0=rv, tables=tables) for c0 in cands]
         k = int(np.argmin([f[4][-1] for f in refits]))
@@ -450,13 +464,14 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=Non
     """The arm grid and the Gauss-Newton rounds of :func:`fit_body` from the build ``shape``
     (its local changes included) and rigid placement (R0, t0), or from the pose ``rv0``
     (k, 3) without the arm grid: (shape, rotation vectors (k, 3), R, t, cost per round).
-    ``tables``: :meth:`PosableBody.local_tables` of ``shape``'s phenotypes, when known."""
+    ``tables``: :meth:`PosableBody.local_tables` of ``shape``'s phenotypes at
+    :attr:`PosableBody.fit_ids`, when known."""
     ids = body.fit_ids
     rv = torch.zeros(len(body.bones), 3) if rv0 is None else torch.as_tensor(rv0).float()
     # arms: a coarse grid over abduction x elbow flexion per side before Gauss-Newton, which
     # from the standing pose stops at about half of a bent elbow (the hand pairs with the hip)
     if rv0 is None:
-        rest_v, rest_bp = body.rest(shape)
+        rest_v, rest_bp = body.rest(shape, ids)
     for side in ("l", "r") if rv0 is None else ():
         ab, el = body.arm_axes(side)
         ia, ie = body.group_of.index(f"arm_{side}"), body.group_of.index(f"elbow_{side}")
@@ -466,7 +481,7 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=Non
         RV[:, ia] = torch.from_numpy(grid[:, :1] * ab).float()
         RV[:, ie] = torch.from_numpy(grid[:, 1:] * el).float()
         with torch.no_grad():
-            V = body.batch(RV, rest_v[ids], rest_bp, ids).double().numpy()
+            V = body.batch(RV, rest_v, rest_bp, ids).double().numpy()
         sc = [chamfer(anny_to_template(v) @ R0.T + t0, coarse) for v in V]
         rv = RV[int(np.argmin(sc))].clone()
         if log:
@@ -483,8 +498,7 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=Non
     k3 = len(stiff)
     trust = np.r_[np.full(3, MAX_STEP[0]), np.full(3, MAX_STEP[1]), np.full(k3, MAX_STEP[0]),
                   np.full(n_ph, MAX_STEP[2]), np.full(2 * L, MAX_STEP[3])]
-    tables = body.local_tables(shape) if tables is None else tables
-    tv = (tables[0][:, :, ids].contiguous(), tables[1])
+    tv = body.local_tables(shape, ids=ids) if tables is None else tables
     c = np.array([shape.get(k, 0.0) for k in body.local])   # local changes, signed
     history = []
     for sigma, iters, local in rounds:

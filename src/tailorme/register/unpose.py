@@ -137,9 +137,9 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
         return flat.reshape(-1, P, 3).transpose(1, 0, 2)
 
     # start: Procrustes of the reference body onto the skin
-    v0, bp0 = body.rest(shape)
+    v0, bp0 = body.rest(shape, ids)  # every rest shape here: the vertices ``ids`` only
     with torch.no_grad():
-        V = body.skin(v0[ids], bp0, body.pose_tensor(rv), ids)[0]
+        V = body.skin(v0, bp0, body.pose_tensor(rv), ids)[0]
     X0 = anny_to_template(points(V.double().numpy()))
     a, b = X0 - X0.mean(0), y - y.mean(0)
     U_, _, Wt = np.linalg.svd(a.T @ b)
@@ -157,30 +157,34 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
                   np.full(len(PHENOTYPES), ms[2]), np.full(len(body.local), ms[3])]
     ref = np.array([shape[k] for k in names])
     # local changes: Anny blends one target per side, so each is linear on either side
-    lt_v, lt_p = body.local_tables(shape)
-    lt_v = lt_v[:, :, ids]
+    lt_v, lt_p = body.local_tables(shape, ids=ids)
 
-    def descend(grid_at, R, t, rv, shape, n):
+    def evaluate(R, t, rv, shape):
+        """The target points (s, 3) of the body at (R, t, rv, shape) and their Jacobian
+        (P, s, 3). The shape is linearised every time (exact: Anny's phenotypes blend
+        between anchor shapes, a linear model drifts), so a step that made it worse can be
+        undone."""
+        v_ph, dV_ph, bp_ph, dP_ph = body.linearise(shape, ids=ids)
+        c = np.array([shape[k] for k in body.local])
+        side = torch.from_numpy((c >= 0).astype(np.float32))
+        dV = torch.cat([dV_ph, side[:, None, None] * lt_v[0]
+                        - (1 - side)[:, None, None] * lt_v[1]])
+        dP = torch.cat([dP_ph, side[:, None, None, None] * lt_p[0]
+                        - (1 - side)[:, None, None, None] * lt_p[1]])
+        with torch.no_grad():
+            V, J = body.jacobian(rv, (v_ph, dV, bp_ph, dP), torch.zeros(m), ids)
+        return (anny_to_template(points(V.double().numpy())) @ R.T + t,
+                anny_to_template(points(J.double().numpy())) @ R.T)
+
+    def descend(grid_at, R, t, rv, shape, n, first=None):
         """At most ``n`` Gauss-Newton steps from (R, t, rv, shape), the build grid tried
-        before the steps ``grid_at``: (the best (distance, R, t, rv, shape), mm per step,
-        whether it settled)."""
+        before the steps ``grid_at``; ``first``: :func:`evaluate` of the start, when known:
+        (the best (distance, R, t, rv, shape), mm per step, whether it settled)."""
         history, best, scale, backed = [], None, 1.0, False
         for it in range(n):
             if it in grid_at and not backed:
                 shape = _best_build(body, shape, rv, R, t, ids, points, y)
-            # the shape is linearised at every step (exact: Anny's phenotypes blend between
-            # anchor shapes, a linear model drifts), so a step that made it worse can be undone
-            v_ph, dV_ph, bp_ph, dP_ph = body.linearise(shape)
-            c = np.array([shape[k] for k in body.local])
-            side = torch.from_numpy((c >= 0).astype(np.float32))
-            dV = torch.cat([dV_ph[:, ids], side[:, None, None] * lt_v[0]
-                            - (1 - side)[:, None, None] * lt_v[1]])
-            dP = torch.cat([dP_ph, side[:, None, None, None] * lt_p[0]
-                            - (1 - side)[:, None, None, None] * lt_p[1]])
-            with torch.no_grad():
-                V, J = body.jacobian(rv, (v_ph[ids], dV, bp_ph, dP), torch.zeros(m), ids)
-            X = anny_to_template(points(V.double().numpy())) @ R.T + t      # (s, 3)
-            Jx = anny_to_template(points(J.double().numpy())) @ R.T          # (P, s, 3)
+            X, Jx = first if it == 0 and first is not None else evaluate(R, t, rv, shape)
             r = X - y
             dist = float(np.linalg.norm(r, axis=1).mean())
             history.append(round(1000 * dist, 3))
@@ -220,7 +224,10 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
 
     # the runs race for POSE_RACE steps; the one nearest the skin goes on (each run's best:
     # the last step may have overshot)
-    runs = [descend(g, R, t, rv, dict(shape), min(POSE_RACE, steps)) for g in POSE_GRIDS]
+    # (from the same start: its evaluation is shared by the runs without a grid before step 0)
+    start = evaluate(R, t, rv, shape) if any(0 not in g for g in POSE_GRIDS) else None
+    runs = [descend(g, R, t, rv, dict(shape), min(POSE_RACE, steps),
+                    first=None if 0 in g else start) for g in POSE_GRIDS]
     (dist, R, t, rv, shape), history, settled = min(runs, key=lambda run: run[0][0])
     if not settled and steps > POSE_RACE:
         more = descend((), R, t, rv, dict(shape), steps - POSE_RACE)
@@ -247,9 +254,9 @@ def _best_build(body: PosableBody, shape: dict, rv, R, t, ids, points, y) -> dic
     grid = POSE_SHAPE_GRID
     rows = [shape] + [dict(shape, weight=w, muscle=u, proportions=q) for w in grid
                       for u in grid for q in grid]
-    v, bp = body.rest_batch(rows)
+    v, bp = body.rest_batch(rows, ids)
     with torch.no_grad():
-        V = body.batch(rv.repeat(len(rows), 1, 1), v[:, ids], bp, ids).double().numpy()
+        V = body.batch(rv.repeat(len(rows), 1, 1), v, bp, ids).double().numpy()
     X = anny_to_template(points(V)) @ R.T + t                            # (B, s, 3)
     return rows[int(np.argmin(np.linalg.norm(X - y, axis=2).mean(1)))]
 
