@@ -28,6 +28,7 @@ Frames: the fit works in the canonical scan frame (template orientation: +y up, 
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -166,7 +167,8 @@ class PosableBody:
         from .frontend import voxel_pick
 
         self.sex = sex
-        self._subset = None  # (ids' bytes, the Anny view of those rest vertices)
+        # (ids' bytes, the Anny view of those rest vertices / their sparse skinning weights)
+        self._subset = self._weights = None
         # one body at a time: Anny's dense LBS (no Warp to import and load)
         self.model = anny_model(local_changes="default" if local else "none", skinning="lbs")
         self.corr = correspondence(template, sex)
@@ -292,15 +294,29 @@ class PosableBody:
         ((B,) 104, 4, 4), by Anny's kinematics and one skinning product."""
         bp = bp.expand(len(RV), -1, -1, -1) if bp.dim() == 3 else bp
         T, _ = self.model.get_bone_transforms(self.pose_tensor(RV), bp)
-        W = self.dense_weights[torch.from_numpy(ids)]
-        # (B, n, 3, 4) blended transforms, contiguous, and x = A[:, :, :3] v + A[:, :, 3] as
-        # three multiply-adds: 2.5x faster than the einsum of a transposed product (B = 128)
-        A = (W @ T[:, :, :3, :].reshape(len(T), T.shape[1], 12)).view(len(T), len(ids), 3, 4)
-        v = v.expand(len(RV), -1, -1) if v.dim() == 2 else v
+        B, nb, n = len(T), T.shape[1], len(ids)
+        # the blended transforms of all B poses as one sparse product (n, 104) @ (104, B * 12)
+        # (a vertex blends at most 9 bones, 2.5 on average: 4x faster than the dense weights'
+        # product at n = 5757, B = 98), then x = A[..., :3] v + A[..., 3] as three
+        # multiply-adds in the product's (n, B) layout
+        A = (self.sparse_weights(ids) @ T[:, :, :3, :].permute(1, 0, 2, 3).reshape(nb, B * 12)
+             ).view(n, B, 3, 4)
+        v = (v.expand(B, -1, -1) if v.dim() == 2 else v).transpose(0, 1)        # (n, B, 3)
         x = A[..., 3].clone()
         for j in range(3):
             x += A[..., j] * v[:, :, j:j + 1]
-        return x
+        return x.transpose(0, 1).contiguous()
+
+    def sparse_weights(self, ids: np.ndarray) -> torch.Tensor:
+        """The skinning weights of the vertices ``ids`` (k, 104) as a CSR tensor (the last
+        one asked for is kept)."""
+        key = np.asarray(ids, dtype=np.int64).tobytes()
+        if self._weights is None or self._weights[0] != key:
+            with warnings.catch_warnings():  # "sparse CSR support is in beta"
+                warnings.simplefilter("ignore", UserWarning)
+                W = self.dense_weights[torch.from_numpy(np.asarray(ids))].to_sparse_csr()
+            self._weights = (key, W)
+        return self._weights[1]
 
     def jacobian(self, rv: torch.Tensor, lin, dp: torch.Tensor, ids: np.ndarray,
                  h: float = 1e-3):
@@ -310,11 +326,15 @@ class PosableBody:
         batched forward difference through Anny's kinematics and the skinning."""
         v0, dV, bp0, dP = lin
         k, m = rv.numel(), len(dp)
-        eye = torch.eye(k + m) * h
-        RV = rv.reshape(1, -1) + torch.cat([torch.zeros(1, k), eye[:k, :k], torch.zeros(m, k)])
-        DP = dp[None] + torch.cat([torch.zeros(1, m), torch.zeros(k, m), eye[k:, k:]])
-        V = self.batch(RV.reshape(len(RV), -1, 3), v0 + torch.einsum("bk,knj->bnj", DP, dV),
-                       bp0 + torch.einsum("bk,kxij->bxij", DP, dP), ids)
+        RV = rv.reshape(1, -1) + torch.cat([torch.zeros(1, k), torch.eye(k) * h,
+                                            torch.zeros(m, k)])
+        # the rest shape at dp for the first 1 + k rows, then each offset moved by h (no
+        # (1 + k + m) x m product: the rows are the base or one column away from it)
+        vb = v0 + torch.einsum("k,knj->nj", dp, dV)
+        bpb = bp0 + torch.einsum("k,kxij->xij", dp, dP)
+        V = self.batch(RV.reshape(len(RV), -1, 3),
+                       torch.cat([vb.expand(k + 1, -1, -1), vb + h * dV]),
+                       torch.cat([bpb.expand(k + 1, -1, -1, -1), bpb + h * dP]), ids)
         return V[0], (V[1:] - V[:1]) / h
 
     def arm_axes(self, side: str) -> tuple[np.ndarray, np.ndarray]:
