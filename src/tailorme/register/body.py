@@ -167,8 +167,7 @@ class PosableBody:
         from .frontend import voxel_pick
 
         self.sex = sex
-        # (ids' bytes, the Anny view of those rest vertices / their sparse skinning weights)
-        self._subset = self._weights = None
+        self._by_ids = None  # :meth:`_on`'s last (ids' bytes, Anny view, sparse weights)
         # one body at a time: Anny's dense LBS (no Warp to import and load)
         self.model = anny_model(local_changes="default" if local else "none", skinning="lbs")
         self.corr = correspondence(template, sex)
@@ -227,19 +226,24 @@ class PosableBody:
     def rest_batch(self, rows: list[dict], ids: np.ndarray | None = None):
         """Rest vertices (B, n, 3) and bone poses (B, 104, 4, 4) (float32) of the shapes
         ``rows`` (B dicts), by Anny's rest model (no posing or skinning); with ``ids`` (k,)
-        only those vertices ((B, k, 3), :func:`~tailorme.population.correspondence.vertex_subset`)."""
+        only those vertices ((B, k, 3),
+        :func:`~tailorme.population.correspondence.vertex_subset`)."""
         phen, local = self._inputs(rows)
         with torch.no_grad():
-            v, bp = rest_model(self.model if ids is None else self.subset(ids), phen, local,
+            v, bp = rest_model(self.model if ids is None else self._on(ids)[0], phen, local,
                                batch=len(rows))
         return v.float(), bp.float()
 
-    def subset(self, ids: np.ndarray):
-        """The Anny view of the rest vertices ``ids`` (the last one asked for is kept)."""
+    def _on(self, ids: np.ndarray):
+        """(the Anny view of the rest vertices ``ids``, their skinning weights (k, 104) as a
+        CSR tensor), kept for the last ``ids`` asked for (a fit asks for one set)."""
         key = np.asarray(ids, dtype=np.int64).tobytes()
-        if self._subset is None or self._subset[0] != key:
-            self._subset = (key, vertex_subset(self.model, ids))
-        return self._subset[1]
+        if self._by_ids is None or self._by_ids[0] != key:
+            with warnings.catch_warnings():  # "sparse CSR support is in beta"
+                warnings.simplefilter("ignore", UserWarning)
+                W = self.dense_weights[torch.from_numpy(np.asarray(ids))].to_sparse_csr()
+            self._by_ids = (key, vertex_subset(self.model, ids), W)
+        return self._by_ids[1:]
 
     def rest(self, shape: dict, ids: np.ndarray | None = None):
         """Rest vertices (n, 3) (or ``ids``' (k, 3)) and bone poses (104, 4, 4) (float32) of
@@ -299,24 +303,13 @@ class PosableBody:
         # (a vertex blends at most 9 bones, 2.5 on average: 4x faster than the dense weights'
         # product at n = 5757, B = 98), then x = A[..., :3] v + A[..., 3] as three
         # multiply-adds in the product's (n, B) layout
-        A = (self.sparse_weights(ids) @ T[:, :, :3, :].permute(1, 0, 2, 3).reshape(nb, B * 12)
+        A = (self._on(ids)[1] @ T[:, :, :3, :].permute(1, 0, 2, 3).reshape(nb, B * 12)
              ).view(n, B, 3, 4)
         v = (v.expand(B, -1, -1) if v.dim() == 2 else v).transpose(0, 1)        # (n, B, 3)
         x = A[..., 3].clone()
         for j in range(3):
             x += A[..., j] * v[:, :, j:j + 1]
         return x.transpose(0, 1).contiguous()
-
-    def sparse_weights(self, ids: np.ndarray) -> torch.Tensor:
-        """The skinning weights of the vertices ``ids`` (k, 104) as a CSR tensor (the last
-        one asked for is kept)."""
-        key = np.asarray(ids, dtype=np.int64).tobytes()
-        if self._weights is None or self._weights[0] != key:
-            with warnings.catch_warnings():  # "sparse CSR support is in beta"
-                warnings.simplefilter("ignore", UserWarning)
-                W = self.dense_weights[torch.from_numpy(np.asarray(ids))].to_sparse_csr()
-            self._weights = (key, W)
-        return self._weights[1]
 
     def jacobian(self, rv: torch.Tensor, lin, dp: torch.Tensor, ids: np.ndarray,
                  h: float = 1e-3):
