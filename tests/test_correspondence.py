@@ -4,6 +4,8 @@ The registration is cached in ~/.cache/tailorme (not the per-session test cache)
 computed once per machine (about a minute on 2 cores, plus Anny's own one-time model build).
 """
 
+import subprocess
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -218,3 +220,26 @@ def test_female_correspondence(template):
     for body in C.mapping_report(template, c):
         assert body["flipped_vs_reference"] < 0.001 * len(template.skin_faces)
         assert abs(body["volume_ratio"] - 1.0) < 0.01
+
+
+def _fresh(code: str) -> str:
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-1500:]
+    return out.stdout.strip()
+
+
+def test_anny_imports_without_the_torch_compiler():
+    """A fresh process imports Anny without torch._dynamo (1.2 s of a cold pose step); roma's
+    functions that dynamo would have wrapped still work, and the real torch._dynamo loads
+    afterwards. Where the stand-in does not serve, Anny is imported plainly."""
+    check = ("import sys, torch; roma = import_roma(); "
+             "R = roma.special_procrustes(torch.randn(4, 3, 3)); "
+             "assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand(4, 3, 3), "
+             "atol=1e-5); loaded = 'torch._dynamo' in sys.modules; import torch._dynamo; "
+             "assert callable(torch._dynamo.optimize); print(loaded)")
+    head = "from tailorme.population.anny_import import import_anny, import_roma; "
+    assert _fresh(head + "import_anny(); " + check) == "False"
+    refuse = ("import tailorme.population.anny_import as ai; "
+              "ai._disable = lambda *a, **k: (_ for _ in ()).throw(AttributeError('no')); ")
+    assert _fresh(head + refuse + "ai.import_anny(); " + check) == "True"

@@ -169,7 +169,6 @@ def sample_parameters(config: PopulationConfig) -> dict[str, dict[str, np.ndarra
     their labels.
     """
     import torch
-    from anny.shape_distribution import SimpleShapeDistribution
     from scipy.stats import beta as beta_dist
 
     from .correspondence import anny_model
@@ -182,7 +181,9 @@ def sample_parameters(config: PopulationConfig) -> dict[str, dict[str, np.ndarra
             raise ValueError(f"unknown sampling recipe {config.sampling!r} (use {RECIPES})")
         return sample_real_v2(config.sex, config.n, config.seed, config.local_change_scale,
                               standing=config.sampling == STANDING)
-    model = anny_model(config.sex)
+    model = anny_model(config.sex)  # imports Anny (anny_import)
+    from anny.shape_distribution import SimpleShapeDistribution
+
     dist = SimpleShapeDistribution(model)
     n, s = config.n, config.local_change_scale
     pheno = ("height", "weight", "muscle", "proportions")

@@ -301,12 +301,13 @@ def draw_free(sex: str, streams, years: np.ndarray, fat: np.ndarray, scale: floa
     """Free parameters (name -> (n,)) of subjects with their own ``streams``, ages and
     :func:`adiposity` z-scores ``fat``."""
     import torch
-    from anny.shape_distribution import SimpleShapeDistribution
     from scipy.stats import beta as beta_dist
 
     from .correspondence import anny_model
 
-    model = anny_model(sex)
+    model = anny_model(sex)  # imports Anny (anny_import)
+    from anny.shape_distribution import SimpleShapeDistribution
+
     dist = SimpleShapeDistribution(model)
     pre = "boys" if sex == "male" else "girls"
     u = np.array([r.uniform(size=2) for r in streams]).reshape(len(streams), 2)

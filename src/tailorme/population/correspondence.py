@@ -35,6 +35,7 @@ from ..core.sex import Sex
 from ..mesh.closest import NearestFaces, closest_point_on_triangles
 from ..mesh.geometry import adjacency, enclosed_volume, face_normals, vertex_normals
 from ..mesh.nricp import fit_surface, flipped
+from .anny_import import import_anny, import_roma
 
 #: corr-2: the nearest-face search and surface fit of mesh/closest and mesh/nricp (63c9a0d) and
 #: SuperLU in the NRICP solves (65cf8fd) changed the result without a new version; caches made
@@ -103,7 +104,7 @@ def anny_model(sex: str | None = None, local_changes: str = "none",
     key = (local_changes, skinning)
     if key not in _MODELS:
         try:
-            import anny
+            anny = import_anny()
         except ImportError as exc:  # pragma: no cover - anny is a dependency
             raise TailorMeError(f"the Anny body model is missing ({exc}): pip install anny") \
                 from None
@@ -268,7 +269,7 @@ def _similarity(X, Y, body):
 
 
 def _pose_matrix(rv, bones):
-    import roma
+    roma = import_roma()
     P = torch.eye(4).repeat(1, 104, 1, 1)
     P[0, bones, :3, :3] = roma.rotvec_to_rotmat(rv)
     return P
@@ -346,7 +347,7 @@ def _embed_all(P, Y, Yn, F, target, tol=1e-6):
 
 
 def _register(template, sex: str, verbose: bool = False) -> "Correspondence":
-    import anny
+    anny = import_anny()
     t0 = time.perf_counter()
 
     def log(msg):
@@ -493,7 +494,7 @@ def _load(path: Path, template, sex: str) -> Correspondence:
 def correspondence_path(template, sex: str, cache_dir=None) -> Path:
     """The cache file (in ``cache_dir``, ``$TAILORME_CORR_CACHE`` or ``$TAILORME_CACHE``),
     keyed by template hash, anny version, algorithm version and sex."""
-    import anny
+    anny = import_anny()
     parts = (template.hash, anny.__version__, ALGO_VERSION, sex)
     cache_dir = cache_dir or os.environ.get("TAILORME_CORR_CACHE")
     if not cache_dir:

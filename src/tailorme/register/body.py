@@ -40,6 +40,7 @@ from ..mesh.geometry import vertex_normals
 from ..population.correspondence import (N_ANNY, anny_model, anny_to_template, correspondence,
                                          posed, reference_phenotype, rest_model,
                                          vertex_subset)
+from ..population.anny_import import import_roma
 from ..population.pose import pose_rig
 from .losses import ScanPoints, chamfer, floor_centre, normal_equations, rigid_icp
 
@@ -118,9 +119,7 @@ def group_angles_deg(groups, rotvecs: np.ndarray) -> dict[str, float]:
 
 def rotvec_matrix(rv: torch.Tensor) -> torch.Tensor:
     """(..., 3) rotation vectors -> (..., 3, 3) rotation matrices."""
-    import roma
-
-    return roma.rotvec_to_rotmat(rv)
+    return import_roma().rotvec_to_rotmat(rv)
 
 
 @dataclass(frozen=True)
