@@ -310,6 +310,18 @@ class PosableBody:
             x += A[..., j] * v[:, :, j:j + 1]
         return x.transpose(0, 1).contiguous()
 
+    def builds(self, shape: dict, rv: torch.Tensor, ids: np.ndarray, grid=SHAPE_GRID,
+               first: bool = False) -> tuple[list[dict], np.ndarray]:
+        """The build grid of ``shape`` (weight x muscle x proportions over ``grid``, the rest of
+        ``shape`` kept; ``first``: ``shape`` itself before them) and its bodies' vertices
+        ``ids`` in the pose ``rv`` (B, k, 3) (Anny frame, float64)."""
+        rows = [shape] * first + [dict(shape, weight=w, muscle=u, proportions=q)
+                                  for w in grid for u in grid for q in grid]
+        v, bp = self.rest_batch(rows, ids)
+        with torch.no_grad():
+            V = self.batch(rv.repeat(len(rows), 1, 1), v, bp, ids)
+        return rows, V.double().numpy()
+
     def jacobian(self, rv: torch.Tensor, lin, dp: torch.Tensor, ids: np.ndarray,
                  h: float = 1e-3):
         """Posed vertices ``ids`` (n, 3) (Anny frame) and their Jacobian (P, n, 3) with
@@ -406,11 +418,7 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
     # the START_RANKS best of it are each fitted, and the lowest final cost is kept
     starts = [shape]
     if SHAPE_GRID:
-        rows = [dict(shape, weight=w, muscle=m, proportions=q) for w in SHAPE_GRID
-                for m in SHAPE_GRID for q in SHAPE_GRID]
-        grid_v, grid_bp = body.rest_batch(rows, ids)
-        with torch.no_grad():
-            V = body.batch(rv.repeat(len(rows), 1, 1), grid_v, grid_bp, ids).double().numpy()
+        rows, V = body.builds(shape, rv, ids)
         sc = []
         for v in V:
             Xv = anny_to_template(v) @ R0.T

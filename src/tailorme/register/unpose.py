@@ -223,8 +223,7 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
         return best, history, False
 
     # the runs race for POSE_RACE steps; the one nearest the skin goes on (each run's best:
-    # the last step may have overshot)
-    # (from the same start: its evaluation is shared by the runs without a grid before step 0)
+    # the last step may have overshot); their common start is evaluated once
     start = evaluate(R, t, rv, shape) if any(0 not in g for g in POSE_GRIDS) else None
     runs = [descend(g, R, t, rv, dict(shape), min(POSE_RACE, steps),
                     first=None if 0 in g else start) for g in POSE_GRIDS]
@@ -251,12 +250,7 @@ def _best_build(body: PosableBody, shape: dict, rv, R, t, ids, points, y) -> dic
     """``shape`` or the entry of the build grid (:data:`~.body.SHAPE_GRID` over weight,
     muscle and proportions, the rest of ``shape`` kept) whose body in the pose ``rv`` and
     placement (R, t) lies nearest the targets ``y`` (s, 3), by mean distance."""
-    grid = POSE_SHAPE_GRID
-    rows = [shape] + [dict(shape, weight=w, muscle=u, proportions=q) for w in grid
-                      for u in grid for q in grid]
-    v, bp = body.rest_batch(rows, ids)
-    with torch.no_grad():
-        V = body.batch(rv.repeat(len(rows), 1, 1), v, bp, ids).double().numpy()
+    rows, V = body.builds(shape, rv, ids, POSE_SHAPE_GRID, first=True)
     X = anny_to_template(points(V)) @ R.T + t                            # (B, s, 3)
     return rows[int(np.argmin(np.linalg.norm(X - y, axis=2).mean(1)))]
 

@@ -215,13 +215,15 @@ class Pipeline:
         say("fit")
         if not (self.unpose if unpose is None else unpose):
             return self.fitter(skin), None, 0.0, None
+        def outside_e(res):  # a fit of the scan as it stands: its error outside E, mm
+            return fit_errors_mm(res.layers[0].skin, res.target[0], self.template)["outside_e"]
+
         # the extension (Fitter) of the fit as it stands waits for the pose step's outcome
         keep = self.fitter(skin, extend=False)
-        kept = fit_errors_mm(keep.layers[0].skin, keep.target[0], self.template)["outside_e"]
-        if kept <= self.unpose_above_mm:
+        if outside_e(keep) <= self.unpose_above_mm:
             keep = self.fitter.extend(keep, skin)
-            kept = fit_errors_mm(keep.layers[0].skin, keep.target[0], self.template)["outside_e"]
-            return keep, None, 0.0, {"chosen": "keep", "fit_error_outside_e_mm": {"keep": kept},
+            return keep, None, 0.0, {"chosen": "keep",
+                                     "fit_error_outside_e_mm": {"keep": outside_e(keep)},
                                      "skipped": f"the fit as it stands is within "
                                                 f"{self.unpose_above_mm:g} mm outside E"}
         from ..register.unpose import unpose_skin
@@ -232,15 +234,14 @@ class Pipeline:
         pose_s = time.perf_counter() - t0
         say("fit")
         standing = self.fitter(u.skin)
-        err = {"keep": kept,
+        err = {"keep": outside_e(keep),
                "standing": fit_errors_mm(self._in_scan_pose(standing.layers[0], standing,
                                                             u).skin,
                                          skin, self.template)["outside_e"]}
-        extended = err["standing"] >= KEEP_EXTENSION_BELOW * kept
+        extended = err["standing"] >= KEEP_EXTENSION_BELOW * err["keep"]
         if extended:  # the extension might make the fit as it stands the better one
             keep = self.fitter.extend(keep, skin)
-            err["keep"] = fit_errors_mm(keep.layers[0].skin, keep.target[0],
-                                        self.template)["outside_e"]
+            err["keep"] = outside_e(keep)
         pick = "standing" if err["standing"] < err["keep"] else "keep"
         report = {**u.report, "chosen": pick, "fit_error_outside_e_mm": err,
                   "keep_extended": bool(extended)}
