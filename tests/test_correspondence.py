@@ -243,3 +243,32 @@ def test_anny_imports_without_the_torch_compiler():
     refuse = ("import tailorme.population.anny_import as ai; "
               "ai._disable = lambda *a, **k: (_ for _ in ()).throw(AttributeError('no')); ")
     assert _fresh(head + refuse + "ai.import_anny(); " + check) == "True"
+
+
+def test_anny_kinematics_leave_sympy_unloaded():
+    """Anny's rest model and bone transforms run in a fresh process without loading sympy
+    (torch.broadcast_shapes would, 0.4 s); roma's transforms keep torch's batch shapes and
+    refuse what roma refuses."""
+    code = """
+import sys, torch
+from tailorme.population.correspondence import anny_model, rest_model
+m = anny_model(local_changes="none", skinning="lbs")
+v, bp = rest_model(m, {"gender": [0.0, 1.0]}, batch=2)
+T, _ = m.get_bone_transforms(torch.eye(4).expand(2, m.bone_count, 4, 4).clone(), bp)
+R = T[..., :3, :3]
+assert T.shape == (2, m.bone_count, 4, 4) and torch.allclose(
+    R @ R.transpose(-1, -2), torch.eye(3).expand_as(R), atol=1e-4)
+unloaded = "sympy" not in sys.modules
+import roma
+for a, b in (((4, 1), (1, 5)), ((2, 3), (2, 3)), ((1,), (7,)), ((), ())):
+    r = roma.Rigid(torch.eye(3).expand(*a, 3, 3), torch.zeros(*b, 3))
+    assert r.batch_shape == torch.broadcast_shapes(a, b), (a, b, r.batch_shape)
+for a, b in (((4, 2), (1, 5)), ((3,), (1, 3))):
+    try:
+        roma.Rigid(torch.eye(3).expand(*a, 3, 3), torch.zeros(*b, 3))
+    except AssertionError:
+        continue
+    raise SystemExit(f"roma took {a} and {b}")
+print(unloaded)
+"""
+    assert _fresh(code) == "True"

@@ -9,6 +9,12 @@ Python thread, neither imported yet, ``torch._dynamo`` not loaded), ``torch._dyn
 stand-in whose ``disable`` returns the function it is given; the real module loads as usual the
 first time anything asks for it afterwards. Should the import ask the stand-in for anything
 else, the partial import is dropped and Anny is imported plainly.
+
+The same stack is loaded by the first ``torch.broadcast_shapes`` call (``torch._refs`` imports
+torch.fx's symbolic shapes and sympy there: 0.4 s), and roma calls it in every affine
+transform it builds, which Anny's rest model and kinematics do. Once imported, roma's
+transforms take their batch shape from :func:`_batch_shape` (the same broadcast of two plain
+shapes, in Python; torch's raises the same way roma's own assertion does before it).
 """
 
 from __future__ import annotations
@@ -28,10 +34,45 @@ def _drop(prefixes) -> None:
         del sys.modules[name]
 
 
+def _batch_shape(a, b):
+    """``torch.broadcast_shapes(a, b)`` of two shapes of one length, each pair of sizes equal
+    or one of them 1 (what roma asserts before it asks)."""
+    import torch
+
+    return torch.Size(x if y == 1 else y for x, y in zip(a, b))
+
+
+def _affine_init(self, linear, translation):
+    """roma's ``_BaseAffine.__init__`` (roma 1.x) with :func:`_batch_shape`."""
+    self.linear, self.translation = linear, translation
+    a, b = tuple(linear.shape[: -self._linear_ndim]), tuple(translation.shape[:-1])
+    assert len(a) == len(b) and all(x == y or x == 1 or y == 1 for x, y in zip(a, b)), (
+        "Linear and translation parts should have the same number of batch dimensions, with "
+        f"broadcastable sizes (got {a} and {b}).")
+    self.batch_shape = _batch_shape(a, b)
+
+
+def _shapes_in_python(roma) -> None:
+    """roma's transforms broadcast their batch shapes with :func:`_affine_init` (the module
+    notes), where roma's own initialiser is the one this replaces."""
+    base = getattr(getattr(roma, "transforms", None), "_BaseAffine", None)
+    init = getattr(base, "__init__", None)
+    code = getattr(init, "__code__", None)
+    if (code is not None and init is not _affine_init and "broadcast_shapes" in code.co_names
+            and code.co_varnames[:3] == ("self", "linear", "translation")):
+        base.__init__ = _affine_init
+
+
 def import_anny():
     """The ``anny`` module (see the module notes); its ``ImportError`` as it is."""
     if "anny" in sys.modules:
         return sys.modules["anny"]
+    anny = _import_anny()
+    _shapes_in_python(sys.modules["roma"])
+    return anny
+
+
+def _import_anny():
     import torch
 
     if ("torch._dynamo" in sys.modules or "roma" in sys.modules
