@@ -212,6 +212,23 @@ def test_rest_model_is_the_forward_pass_rest_shape():
     assert torch.equal(C.rest_model(model, phen, local, batch=3)[0], v)
 
 
+@pytest.mark.parametrize("local_changes", ["default", "none"])
+def test_blend_coefficients_are_annys(local_changes):
+    """Our blend coefficients are Anny's own (its per-label loop replaced), for phenotypes at
+    their bounds and between, local changes on both sides and at zero, batched."""
+    model = C.anny_model(local_changes=local_changes, skinning="lbs")
+    rng = np.random.default_rng(3)
+    phen = {k: np.r_[0.0, 1.0, rng.random(4)].tolist() for k in ("gender", "age", "weight")}
+    phen["height"] = 0.25
+    labels = list(model.local_change_labels)
+    local = ({k: np.r_[0.0, -1.0, 1.0, rng.uniform(-1, 1, 3)].tolist() for k in labels[::7]}
+             if labels else None)
+    ph, lc = C._inputs(model, phen, local, 6)
+    ours = C.blend_coefficients(model, phen, local, batch=6)
+    assert torch.equal(ours, model.get_phenotype_blendshape_coefficients(**ph, local_changes=lc))
+    assert ours.shape[0] == 6 and (ours[0] != ours[1]).any()
+
+
 @pytest.mark.slow
 def test_female_correspondence(template):
     c = C.correspondence(template, "female", cache_dir=CACHE)

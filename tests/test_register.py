@@ -307,6 +307,38 @@ def test_posable_body_soles_are_both_feet_facing_down(template):
     assert len(body.sole) < 0.05 * len(body.fit_ids)
 
 
+def test_posable_body_jacobian_is_the_derivative_of_the_posed_vertices(template):
+    """The closed-form rotation columns of :meth:`PosableBody.jacobian` and its shape columns
+    against central differences of the posed vertices (:meth:`PosableBody.batch`), at the
+    standing pose and at a pose 0.3 rad away on every joint."""
+    import torch
+
+    from tailorme.register.body import posable_body
+
+    body = posable_body(template, "female")
+    ids = body.fit_ids[::3]
+    shape = {**body.corr.phenotype, **{k: 0.0 for k in body.local}, "muscle": 0.3}
+    lin = body.linearise(shape, ids=ids)
+    k, m = 3 * len(body.bones), len(lin[1])
+    gen = torch.Generator().manual_seed(0)
+    for scale in (0.0, 0.3):
+        rv = scale * torch.randn(len(body.bones), 3, generator=gen)
+        x, J = body.jacobian(rv, lin, ids)
+        assert J.shape == (k + m, len(ids), 3)
+        assert torch.allclose(x, body.batch(rv[None], lin[0], lin[2], ids)[0], atol=1e-6)
+        h = 2e-3
+        E = torch.eye(k).reshape(k, -1, 3) * h
+        fd = (body.batch(rv + E, lin[0], lin[2], ids) - body.batch(rv - E, lin[0], lin[2], ids)
+              ) / (2 * h)
+        col = (J[:k] - fd).norm(dim=(1, 2)) / fd.norm(dim=(1, 2))
+        assert col.max() < 2e-3, col.max()                 # float32 differences
+        for c in range(0, m, 5):                           # shape columns: forward differences
+            sv = lin[0] + 1e-3 * lin[1][c]
+            sp = lin[2] + 1e-3 * lin[3][c]
+            d = (body.batch(rv[None], sv, sp, ids)[0] - x) / 1e-3
+            assert torch.allclose(J[k + c], d, atol=1e-3)
+
+
 # --------------------------------------------------------------------------------------------
 # unposing a skin already in template topology (issue 11 item 3)
 

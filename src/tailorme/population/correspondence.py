@@ -152,10 +152,38 @@ def rest_model(model, phen: dict, local: dict | None = None, batch: int | None =
     (B, 104, 4, 4), torch, Anny frame; arguments as :func:`posed`. The same values as
     :func:`posed`'s ``rest_vertices`` / ``rest_bone_poses`` (bit for bit) without posing and
     skinning every vertex: 0.6x its time for the 7 bodies of a linearisation."""
-    ph, lc = _inputs(model, phen, local, batch)
-    coeffs = model.get_phenotype_blendshape_coefficients(**ph, local_changes=lc)
-    out = model.get_rest_model(coeffs)
+    out = model.get_rest_model(blend_coefficients(model, phen, local, batch))
     return out["rest_vertices"], out["rest_bone_poses"]
+
+
+def blend_coefficients(model, phen: dict, local: dict | None = None,
+                       batch: int | None = None) -> torch.Tensor:
+    """Anny's blend shape coefficients (B, A) of :func:`posed`'s arguments: the values of
+    Anny's ``get_phenotype_blendshape_coefficients`` (test) with the two sides of the local
+    changes set by one product, where Anny loops over its 254 labels in Python (13.5 -> 2 ms
+    for the 7 bodies of a linearisation, on 2 cores)."""
+    from anny.models.phenotype import phenotype_blendshape_weights
+
+    ph, lc = _inputs(model, phen, local, batch)
+    B = max([len(v) for v in (*ph.values(), *(lc or {}).values())], default=1)
+    labels = list(model.phenotype_labels)
+    P = torch.full((B, len(labels)), 0.5, dtype=model.dtype)
+    for k, v in ph.items():
+        P[:, labels.index(k)] = v
+    groups = [phenotype_blendshape_weights(P, labels, model.anchors,
+                                           model.stacked_phenotype_blend_shapes_mask,
+                                           extrapolate=model.extrapolate_phenotypes)]
+    if model.phenotype_blendshape_projection is not None:
+        groups[0] = groups[0] @ model.phenotype_blendshape_projection
+    if model.facial_action_labels:
+        groups.append(torch.zeros(B, len(model.facial_action_labels), dtype=model.dtype))
+    if model.local_change_labels:
+        L = torch.zeros(B, len(model.local_change_labels), dtype=model.dtype)
+        where = {k: i for i, k in enumerate(model.local_change_labels)}
+        for k, v in (lc or {}).items():
+            L[:, where[k]] = v
+        groups.append(torch.stack([L.clamp_min(0.0), (-L).clamp_min(0.0)], 2).reshape(B, -1))
+    return torch.cat(groups, 1)
 
 
 def vertex_subset(model, ids: np.ndarray):

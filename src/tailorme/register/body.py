@@ -122,6 +122,36 @@ def rotvec_matrix(rv: torch.Tensor) -> torch.Tensor:
     return import_roma().rotvec_to_rotmat(rv)
 
 
+def _left_jacobian(rv: torch.Tensor) -> torch.Tensor:
+    """(k, 3, 3) left Jacobians of SO(3) at the rotation vectors ``rv`` (k, 3):
+    exp(rv + d) = exp(J d) exp(rv) to first order in d."""
+    t = torch.linalg.norm(rv, dim=1)[:, None, None]
+    K = torch.zeros(len(rv), 3, 3, dtype=rv.dtype)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -rv[:, 2], rv[:, 1], -rv[:, 0]
+    K = K - K.transpose(1, 2)
+    small = t < 1e-4
+    ts = torch.where(small, torch.ones_like(t), t)
+    a = torch.where(small, 0.5 - t ** 2 / 24, (1 - torch.cos(ts)) / ts ** 2)
+    b = torch.where(small, 1 / 6 - t ** 2 / 120, (ts - torch.sin(ts)) / ts ** 3)
+    return torch.eye(3, dtype=rv.dtype) + a * K + b * (K @ K)
+
+
+class _OnIds(NamedTuple):
+    """:meth:`PosableBody._on`'s tables of the Anny rest vertices ``ids`` (n,): ``view`` (Anny
+    with those rest vertices, :func:`~tailorme.population.correspondence.vertex_subset`),
+    ``weights`` (n, 104) their skinning weights (CSR); the weights' e nonzeros' ``row`` and
+    ``bone`` (e,); ``pairs`` (n * k, e) CSR: entry (i * k + j, l) the weight of nonzero l,
+    vertex i, where its bone turns with joint j (:attr:`PosableBody.below`); ``turned``
+    (n, k) those weights' sums."""
+
+    view: object
+    weights: torch.Tensor
+    row: torch.Tensor
+    bone: torch.Tensor
+    pairs: torch.Tensor
+    turned: torch.Tensor
+
+
 @dataclass(frozen=True)
 class BodyFit:
     """A fitted posable body.
@@ -166,7 +196,7 @@ class PosableBody:
         from .frontend import voxel_pick
 
         self.sex = sex
-        self._by_ids = None  # :meth:`_on`'s last (ids' bytes, Anny view, sparse weights)
+        self._by_ids: dict = {}  # :meth:`_on`'s tables of the last two sets of ids
         # one body at a time: Anny's dense LBS (no Warp to import and load)
         self.model = anny_model(local_changes="default" if local else "none", skinning="lbs")
         self.corr = correspondence(template, sex)
@@ -189,8 +219,18 @@ class PosableBody:
         self.stiffness = torch.tensor([next((v for k, v in STIFF.items()
                                              if labels[b].startswith(k)), 1.0) for b in bones])
         parents = [self.rig.parents[b] for b in bones]
-        gp = np.stack([self.rig.chain[p] if p >= 0 else np.eye(3) for p in parents])
+        if min(parents) < 0:
+            raise ValueError("the root is placed by the rigid transform, not a joint of JOINTS")
+        gp = np.stack([self.rig.chain[p] for p in parents])
         self.gp = torch.from_numpy(gp).float()                    # (k, 3, 3)
+        self.parents = np.array(parents)
+        # below[b, j]: bone b is bones[j] or one of its descendants (turns with it)
+        below = np.zeros((m.bone_count, len(bones)), bool)
+        below[bones, np.arange(len(bones))] = True
+        for c, p in enumerate(self.rig.parents):  # parents come before children in Anny
+            if p >= 0:
+                below[c] |= below[p]
+        self.below = below
         self.base = self.corr.pose_tensor(1).clone()              # (1, 104, 4, 4)
         self.cover = np.unique(self.faces[np.unique(self.corr.face_ids)])
         # shape parameters: name -> (Anny labels it drives, prior sd, bounds)
@@ -229,20 +269,33 @@ class PosableBody:
         :func:`~tailorme.population.correspondence.vertex_subset`)."""
         phen, local = self._inputs(rows)
         with torch.no_grad():
-            v, bp = rest_model(self.model if ids is None else self._on(ids)[0], phen, local,
+            v, bp = rest_model(self.model if ids is None else self._on(ids).view, phen, local,
                                batch=len(rows))
         return v.float(), bp.float()
 
-    def _on(self, ids: np.ndarray):
-        """(the Anny view of the rest vertices ``ids``, their skinning weights (k, 104) as a
-        CSR tensor), kept for the last ``ids`` asked for (a fit asks for one set)."""
+    def _on(self, ids: np.ndarray) -> "_OnIds":
+        """The tables of the rest vertices ``ids`` (:class:`_OnIds`), kept for the last two
+        sets of ``ids`` asked for (a fit asks for one or two)."""
         key = np.asarray(ids, dtype=np.int64).tobytes()
-        if self._by_ids is None or self._by_ids[0] != key:
+        if key not in self._by_ids:
+            idx = torch.from_numpy(np.asarray(ids, dtype=np.int64))
+            Wd = self.dense_weights[idx]
+            n, k = len(idx), len(self.bones)
+            row, bone = (t.numpy() for t in torch.nonzero(Wd, as_tuple=True))
+            # (vertex, joint) <- (vertex, bone) pairs where the bone turns with the joint
+            e, j = np.nonzero(self.below[bone])
             with warnings.catch_warnings():  # "sparse CSR support is in beta"
                 warnings.simplefilter("ignore", UserWarning)
-                W = self.dense_weights[torch.from_numpy(np.asarray(ids))].to_sparse_csr()
-            self._by_ids = (key, vertex_subset(self.model, ids), W)
-        return self._by_ids[1:]
+                W = Wd.to_sparse_csr()
+                G = torch.sparse_coo_tensor(
+                    torch.from_numpy(np.stack([row[e] * k + j, e])),
+                    Wd[row[e], bone[e]], (n * k, len(row))).coalesce().to_sparse_csr()
+            turned = (Wd @ torch.from_numpy(self.below).float())            # (n, k)
+            while len(self._by_ids) >= 2:   # a fit's targets and its build grid's
+                self._by_ids.pop(next(iter(self._by_ids)))
+            self._by_ids[key] = _OnIds(vertex_subset(self.model, ids), W, torch.from_numpy(row),
+                                       torch.from_numpy(bone), G, turned)
+        return self._by_ids[key]
 
     def rest(self, shape: dict, ids: np.ndarray | None = None):
         """Rest vertices (n, 3) (or ``ids``' (k, 3)) and bone poses (104, 4, 4) (float32) of
@@ -297,12 +350,17 @@ class PosableBody:
         ((B,) 104, 4, 4), by Anny's kinematics and one skinning product."""
         bp = bp.expand(len(RV), -1, -1, -1) if bp.dim() == 3 else bp
         T, _ = self.model.get_bone_transforms(self.pose_tensor(RV), bp)
+        return self._skinned(T, v, ids)
+
+    def _skinned(self, T: torch.Tensor, v: torch.Tensor, ids: np.ndarray) -> torch.Tensor:
+        """Posed vertices (B, n, 3) of the rest vertices ``v`` ((B,) n, 3) of ``ids`` by the
+        bone transforms ``T`` (B, 104, 4, 4)."""
         B, nb, n = len(T), T.shape[1], len(ids)
         # the blended transforms of all B poses as one sparse product (n, 104) @ (104, B * 12)
         # (a vertex blends at most 9 bones, 2.5 on average: 4x faster than the dense weights'
         # product at n = 5757, B = 98), then x = A[..., :3] v + A[..., 3] as three
         # multiply-adds in the product's (n, B) layout
-        A = (self._on(ids)[1] @ T[:, :, :3, :].permute(1, 0, 2, 3).reshape(nb, B * 12)
+        A = (self._on(ids).weights @ T[:, :, :3, :].permute(1, 0, 2, 3).reshape(nb, B * 12)
              ).view(n, B, 3, 4)
         v = (v.expand(B, -1, -1) if v.dim() == 2 else v).transpose(0, 1)        # (n, B, 3)
         x = A[..., 3].clone()
@@ -322,24 +380,34 @@ class PosableBody:
             V = self.batch(rv.repeat(len(rows), 1, 1), v, bp, ids)
         return rows, V.double().numpy()
 
-    def jacobian(self, rv: torch.Tensor, lin, dp: torch.Tensor, ids: np.ndarray,
-                 h: float = 1e-3):
+    def jacobian(self, rv: torch.Tensor, lin, ids: np.ndarray, h: float = 1e-3):
         """Posed vertices ``ids`` (n, 3) (Anny frame) and their Jacobian (P, n, 3) with
-        respect to the rotation vectors ``rv`` (k, 3, flattened) and the shape offsets ``dp``
-        (m,) about the linearisation ``lin`` (:meth:`linearise` restricted to ``ids``), by one
-        batched forward difference through Anny's kinematics and the skinning."""
-        v0, dV, bp0, dP = lin
-        k, m = rv.numel(), len(dp)
-        RV = rv.reshape(1, -1) + torch.cat([torch.zeros(1, k), torch.eye(k) * h,
-                                            torch.zeros(m, k)])
-        # the rest shape at dp for the first 1 + k rows, then each offset moved by h (no
-        # (1 + k + m) x m product: the rows are the base or one column away from it)
-        vb = v0 + torch.einsum("k,knj->nj", dp, dV)
-        bpb = bp0 + torch.einsum("k,kxij->xij", dp, dP)
-        V = self.batch(RV.reshape(len(RV), -1, 3),
-                       torch.cat([vb.expand(k + 1, -1, -1), vb + h * dV]),
-                       torch.cat([bpb.expand(k + 1, -1, -1, -1), bpb + h * dP]), ids)
-        return V[0], (V[1:] - V[:1]) / h
+        respect to the rotation vectors ``rv`` (k, 3, flattened: P's first 3k rows) and the
+        m shape offsets of the linearisation ``lin`` (:meth:`linearise` restricted to
+        ``ids``, extended by local changes), at offsets 0.
+
+        Rotations in closed form: turning joint j by a small angle about the world axis w
+        turns the bones at and below it about its posed head c_j, so a vertex moves by
+        w x (S_j - s_j c_j), S_j the part of its skinning blend that those bones carry and s_j
+        their weight; a rotation vector's axes in the world are the parent's posed rotation
+        (Anny's 'local-ref' deltas) times the left Jacobian of SO(3) at ``rv``. The shape
+        offsets by one batched forward difference (step ``h``) through Anny's kinematics and
+        the skinning."""
+        vb, dV, bpb, dP = lin
+        k, m, n = len(self.bones), len(dV), len(ids)
+        pose = self.pose_tensor(rv.reshape(k, 3)).expand(m + 1, -1, -1, -1)
+        T, W = self.model.get_bone_transforms(pose, torch.cat([bpb[None], bpb + h * dP]))
+        V = self._skinned(T, torch.cat([vb[None], vb + h * dV]), ids)
+        tab = self._on(ids)
+        T0 = T[0]
+        Y = torch.einsum("eij,ej->ei", T0[tab.bone, :3, :3], vb[tab.row]) + T0[tab.bone, :3, 3]
+        arm = (tab.pairs @ Y).view(n, k, 3) - tab.turned[..., None] * W[0, self.bones, None, :3,
+                                                                           3].transpose(0, 1)
+        U = self.model.reference_bone_orientations[self.parents]
+        axes = (W[0, self.parents, :3, :3] @ U.transpose(1, 2) @ self.gp.transpose(1, 2)
+                @ _left_jacobian(rv.reshape(k, 3)))                       # (k, 3, 3): columns
+        Jr = torch.linalg.cross(axes.transpose(1, 2)[None], arm[:, :, None, :])  # (n, k, 3, 3)
+        return V[0], torch.cat([Jr.reshape(n, 3 * k, 3).transpose(0, 1), (V[1:] - V[:1]) / h])
 
     def arm_axes(self, side: str) -> tuple[np.ndarray, np.ndarray]:
         """World axes (Anny frame) of arm abduction (+ raises) and elbow flexion (+ flexes)
@@ -350,6 +418,20 @@ class PosableBody:
         fa = h[ix[f"wrist.{s}"]] - h[ix[f"lowerarm01.{s}"]]
         ab, el = np.cross(ua, [0.0, 0, 1]), np.cross(ua, fa)
         return ab / np.linalg.norm(ab), el / np.linalg.norm(el)
+
+    def arm_grid(self, rv: torch.Tensor, side: str, abduction=ARM_GRID, flexion=ELBOW_GRID):
+        """The poses ``rv`` (k, 3) with the arm abduction and elbow flexion of side
+        ``"l"``/``"r"`` set to every pair of ``abduction`` x ``flexion`` (degrees from the
+        standing pose, :meth:`arm_axes`): (G, k, 3) rotation vectors and the (G, 2) pairs
+        (rad)."""
+        ab, el = self.arm_axes(side)
+        ia, ie = self.group_of.index(f"arm_{side}"), self.group_of.index(f"elbow_{side}")
+        grid = np.radians(np.stack(np.meshgrid(abduction, flexion, indexing="ij"), -1)
+                          ).reshape(-1, 2)
+        RV = rv.repeat(len(grid), 1, 1)
+        RV[:, ia] = torch.from_numpy(grid[:, :1] * ab).float()
+        RV[:, ie] = torch.from_numpy(grid[:, 1:] * el).float()
+        return RV, grid
 
     def skin(self, rest_v: torch.Tensor, rest_bp: torch.Tensor, pose: torch.Tensor,
              ids: np.ndarray | None = None):
@@ -493,13 +575,7 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=Non
     if rv0 is None:
         rest_v, rest_bp = body.rest(shape, ids)
     for side in ("l", "r") if rv0 is None else ():
-        ab, el = body.arm_axes(side)
-        ia, ie = body.group_of.index(f"arm_{side}"), body.group_of.index(f"elbow_{side}")
-        grid = np.radians(np.stack(np.meshgrid(ARM_GRID, ELBOW_GRID, indexing="ij"), -1)
-                          ).reshape(-1, 2)
-        RV = rv.repeat(len(grid), 1, 1)
-        RV[:, ia] = torch.from_numpy(grid[:, :1] * ab).float()
-        RV[:, ie] = torch.from_numpy(grid[:, 1:] * el).float()
+        RV, grid = body.arm_grid(rv, side)
         with torch.no_grad():
             V = body.batch(RV, rest_v, rest_bp, ids).double().numpy()
         sc = [chamfer(anny_to_template(v) @ R0.T + t0, coarse) for v in V]
@@ -536,7 +612,7 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=Non
             lin = (v_ph + torch.einsum("k,knj->nj", coef, dV),  dV,
                    bp_ph + torch.einsum("k,kxij->xij", coef, dP), dP)
             with torch.no_grad():
-                V, J = body.jacobian(rv, lin, torch.zeros(len(coef)), ids)
+                V, J = body.jacobian(rv, lin, ids)
                 A = body.skin(lin[0], lin[2], body.pose_tensor(rv), ids)[1]
             X = anny_to_template(V.double().numpy()) @ R.T + t
             Jx = anny_to_template(J.double().numpy()) @ R.T            # (P, n, 3)

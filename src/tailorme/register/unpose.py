@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
-import scipy.sparse as sp
 import torch
 
 from ..core.align import align_skin
@@ -34,8 +34,10 @@ from .losses import skew
 POSE_STEPS = 10
 #: The pose fit stops after a step that brought the mean distance down by less (m).
 POSE_TOL = 5e-5
-#: Template vertices the pose fit uses: one per this voxel edge (m).
-POSE_VOXEL = 0.02
+#: Template vertices the pose fit uses: one per this voxel edge (m). 3 cm against 2 cm on 16
+#: synthetic bodies (arms raised 45 degrees): unposed skin 0.086 / 1.266 mm (female / male
+#: mean) against 0.085 / 1.271 mm off the truth outside E, 2483 against 5186 targets.
+POSE_VOXEL = 0.03
 #: The pose fit's runs, each the Gauss-Newton steps with the build grid over weight, muscle
 #: and proportions (:data:`~.body.SHAPE_GRID`) tried at the pose reached before the steps
 #: named, the nearest body kept; the run ending nearest the skin is kept. From the reference
@@ -44,13 +46,24 @@ POSE_VOXEL = 0.02
 #: truth. On 8 synthetic Anny bodies (arms raised 45 degrees) the final mean distance was
 #: 3.08 mm without the grid, 1.98 with it at step 3, 0.45 at steps 1 and 3 (one body caught
 #: at 2.51 mm, which the grid at step 3 alone fits to 0.12); both runs: 0.15 mm, every body.
-#: The price: the pose fit takes 2.4 s instead of 1.4 s on 2 cores (4 of those bodies).
+#: The price then: 2.4 s instead of 1.4 s on 2 cores (4 of those bodies).
 POSE_GRIDS = ((3,), (1, 3))
 #: Gauss-Newton steps the runs of :data:`POSE_GRIDS` race before the nearest goes on alone
 #: (the same bodies as racing all 10 steps, 2.4 against 2.6 s).
 POSE_RACE = 5
 #: Values of weight, muscle and proportions in the pose fit's build grid (all combinations).
 POSE_SHAPE_GRID = SHAPE_GRID
+#: Arm abduction and elbow flexion (degrees from the standing pose, all pairs) tried per side
+#: before the Gauss-Newton steps, the nearest kept: arms hanging at the sides are about 60
+#: degrees below the standing pose, 9 steps of the largest turn, and the 10 steps left such
+#: bodies 4.5-6.7 mm off the truth outside E (3 of 16 synthetic bodies with arms at 20, 60,
+#: -15 and 35 degrees from hanging: the three at -15; with the grid 0.05-0.07 mm; one other
+#: body 0.07 -> 2.5 mm, ``bench/README.md``).
+POSE_ARM_GRID = (-75.0, -60.0, -45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0)
+POSE_ELBOW_GRID = (0.0, 20.0, 40.0)
+#: The runs of :data:`POSE_GRIDS` race, and the build grid ranks its bodies, on every
+#: this-many-th target; the winner goes on on all of them (see ``bench/README.md``).
+POSE_COARSE = 4
 #: Largest change per step (rotation rad, translation m, phenotype, local change): the
 #: registration's :data:`~.body.MAX_STEP` with 2.5x / 2x the shape steps. The known
 #: correspondence makes the shape nearly linear here, and from the reference body the
@@ -118,35 +131,30 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
     sub = voxel_pick(skin, POSE_VOXEL)
     nrm = vertex_normals(skin, template.skin_faces, weighting="area")
     y = (skin - corr.offsets[:, None] * nrm)[sub]                    # (s, 3) targets
-    tri = body.faces[corr.face_ids[sub]]                             # (s, 3) Anny vertices
-    ids, loc = np.unique(tri, return_inverse=True)
-    loc = loc.reshape(tri.shape)
-    # each target point a fixed barycentric blend of 3 of the Anny vertices ``ids``: one
-    # sparse (s, len(ids)) product for the points and for every Jacobian column at once
-    Bm = sp.csr_matrix((corr.barycentrics[sub].ravel(), (np.repeat(np.arange(len(sub)), 3),
-                                                         loc.ravel())), shape=(len(sub), len(ids)))
     shape = {k: 0.0 for k in body.params}
     shape.update({k: float(v) for k, v in corr.phenotype.items() if k in body.params})
     rv = torch.zeros(len(body.bones), 3)
-
-    def points(V):  # ((P,) len(ids), 3) Anny vertices -> ((P,) s, 3) template points
-        if V.ndim == 2:
-            return Bm @ V
-        P = len(V)
-        flat = Bm @ V.transpose(1, 0, 2).reshape(len(ids), -1)             # (s, P * 3)
-        return flat.reshape(-1, P, 3).transpose(1, 0, 2)
+    # the targets: all of them, and every POSE_COARSE-th for the race and the build grid
+    fine = _targets(body, sub, y, shape)
+    coarse = _targets(body, sub[::POSE_COARSE], y[::POSE_COARSE], shape)
 
     # start: Procrustes of the reference body onto the skin
-    v0, bp0 = body.rest(shape, ids)  # every rest shape here: the vertices ``ids`` only
+    v0, bp0 = body.rest(shape, coarse.ids)  # every rest shape: the vertices of the targets
     with torch.no_grad():
-        V = body.skin(v0, bp0, body.pose_tensor(rv), ids)[0]
-    X0 = anny_to_template(points(V.double().numpy()))
-    a, b = X0 - X0.mean(0), y - y.mean(0)
+        V = body.skin(v0, bp0, body.pose_tensor(rv), coarse.ids)[0]
+    X0, y0 = anny_to_template(coarse.points(V)), coarse.y
+    a, b = X0 - X0.mean(0), y0 - y0.mean(0)
     U_, _, Wt = np.linalg.svd(a.T @ b)
     R = (U_ @ np.diag([1, 1, np.sign(np.linalg.det(U_ @ Wt))]) @ Wt).T
-    t = y.mean(0) - X0.mean(0) @ R.T
+    t = y0.mean(0) - X0.mean(0) @ R.T
+    # the arms: the grid of abduction x elbow flexion per side, the nearest kept (a step
+    # turns a joint by at most POSE_MAX_STEP[0], 7 degrees)
+    for side in ("l", "r"):
+        RV, _ = body.arm_grid(rv, side, POSE_ARM_GRID, POSE_ELBOW_GRID)
+        with torch.no_grad():
+            X = anny_to_template(coarse.points(body.batch(RV, v0, bp0, coarse.ids))) @ R.T + t
+        rv = RV[int(np.argmin(np.linalg.norm(X - y0, axis=2).mean(1)))].clone()
     k3, names = 3 * len(body.bones), list(PHENOTYPES) + list(body.local)
-    m = len(names)
     stiff = np.repeat(body.stiffness.numpy(), 3) * POSE_PRIOR
     sh_prior = np.array([PHEN_PRIOR.get(k, 0.0) for k in PHENOTYPES]
                         + [LOCAL_PRIOR / body.params[k].sd ** 2 for k in body.local])
@@ -156,14 +164,13 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
     trust = np.r_[np.full(3, ms[0]), np.full(3, ms[1]), np.full(k3, ms[0]),
                   np.full(len(PHENOTYPES), ms[2]), np.full(len(body.local), ms[3])]
     ref = np.array([shape[k] for k in names])
-    # local changes: Anny blends one target per side, so each is linear on either side
-    lt_v, lt_p = body.local_tables(shape, ids=ids)
 
-    def evaluate(R, t, rv, shape):
-        """The target points (s, 3) of the body at (R, t, rv, shape) and their Jacobian
-        (P, s, 3). The shape is linearised every time (exact: Anny's phenotypes blend
-        between anchor shapes, a linear model drifts), so a step that made it worse can be
-        undone."""
+    def evaluate(tg, R, t, rv, shape):
+        """The points (s, 3) of the targets ``tg`` on the body at (R, t, rv, shape) and
+        their Jacobian (P, s, 3). The shape is linearised every time (exact: Anny's
+        phenotypes blend between anchor shapes, a linear model drifts), so a step that made
+        it worse can be undone."""
+        ids, (lt_v, lt_p) = tg.ids, tg.local
         v_ph, dV_ph, bp_ph, dP_ph = body.linearise(shape, ids=ids)
         c = np.array([shape[k] for k in body.local])
         side = torch.from_numpy((c >= 0).astype(np.float32))
@@ -172,20 +179,21 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
         dP = torch.cat([dP_ph, side[:, None, None, None] * lt_p[0]
                         - (1 - side)[:, None, None, None] * lt_p[1]])
         with torch.no_grad():
-            V, J = body.jacobian(rv, (v_ph, dV, bp_ph, dP), torch.zeros(m), ids)
-        return (anny_to_template(points(V.double().numpy())) @ R.T + t,
-                anny_to_template(points(J.double().numpy())) @ R.T)
+            V, J = body.jacobian(rv, (v_ph, dV, bp_ph, dP), ids)
+        return (anny_to_template(tg.points(V)) @ R.T + t,
+                anny_to_template(tg.points(J)) @ R.T)
 
-    def descend(grid_at, R, t, rv, shape, n, first=None):
-        """At most ``n`` Gauss-Newton steps from (R, t, rv, shape), the build grid tried
-        before the steps ``grid_at``; ``first``: :func:`evaluate` of the start, when known:
-        (the best (distance, R, t, rv, shape), mm per step, whether it settled)."""
+    def descend(tg, grid_at, R, t, rv, shape, n, first=None):
+        """At most ``n`` Gauss-Newton steps on the targets ``tg`` from (R, t, rv, shape),
+        the build grid tried before the steps ``grid_at`` (on the coarse targets);
+        ``first``: :func:`evaluate` of the start, when known: (the best (distance, R, t, rv,
+        shape), mm per step, whether it settled)."""
         history, best, scale, backed = [], None, 1.0, False
         for it in range(n):
             if it in grid_at and not backed:
-                shape = _best_build(body, shape, rv, R, t, ids, points, y)
-            X, Jx = first if it == 0 and first is not None else evaluate(R, t, rv, shape)
-            r = X - y
+                shape = _best_build(body, shape, rv, R, t, coarse)
+            X, Jx = first if it == 0 and first is not None else evaluate(tg, R, t, rv, shape)
+            r = X - tg.y
             dist = float(np.linalg.norm(r, axis=1).mean())
             history.append(round(1000 * dist, 3))
             if best is None or dist <= best[0]:  # (equal: the best again, after a step back)
@@ -222,16 +230,17 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
             shape.update({k: float(new[i]) for i, k in enumerate(names)})
         return best, history, False
 
-    # the runs race for POSE_RACE steps; the one nearest the skin goes on (each run's best:
-    # the last step may have overshot); their common start is evaluated once
-    start = evaluate(R, t, rv, shape) if any(0 not in g for g in POSE_GRIDS) else None
-    runs = [descend(g, R, t, rv, dict(shape), min(POSE_RACE, steps),
+    # the runs race on the coarse targets for POSE_RACE steps (their common start evaluated
+    # once); the one nearest the skin (each run's best: the last step may have overshot)
+    # goes on on all targets until it settles
+    start = evaluate(coarse, R, t, rv, shape) if any(0 not in g for g in POSE_GRIDS) else None
+    runs = [descend(coarse, g, R, t, rv, dict(shape), min(POSE_RACE, steps),
                     first=None if 0 in g else start) for g in POSE_GRIDS]
-    (dist, R, t, rv, shape), history, settled = min(runs, key=lambda run: run[0][0])
-    if not settled and steps > POSE_RACE:
-        more = descend((), R, t, rv, dict(shape), steps - POSE_RACE)
-        if more[0][0] <= dist:
-            (_, R, t, rv, shape), history = more[0], history + more[1]
+    (_, R, t, rv, shape), history, _ = min(runs, key=lambda run: run[0][0])
+    if steps > POSE_RACE:
+        (_, R, t, rv, shape), more, _ = descend(fine, (), R, t, rv, dict(shape),
+                                                steps - POSE_RACE)
+        history = history + more
     pose = body.pose_tensor(rv.detach())
     V_fit, T_fit = body.exact(shape, pose)
     V_st, T_st = body.exact(shape, body.base)
@@ -246,13 +255,41 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
                    standing_transforms=T_st, report=report)
 
 
-def _best_build(body: PosableBody, shape: dict, rv, R, t, ids, points, y) -> dict:
+class _Targets(NamedTuple):
+    """Target points of the pose fit: ``y`` (s, 3) on the skin, ``ids`` (n,) the Anny vertices
+    under them, ``points`` the map of Anny vertices ``ids`` ((P,) n, 3, float32) to the target
+    points ((P,) s, 3, float64, each a fixed barycentric blend of an Anny triangle's corners),
+    ``local``: :meth:`~.body.PosableBody.local_tables` at ``ids``."""
+
+    y: np.ndarray
+    ids: np.ndarray
+    points: object
+    local: tuple
+
+
+def _targets(body: PosableBody, sub: np.ndarray, y: np.ndarray, shape: dict) -> _Targets:
+    """The :class:`_Targets` of the template vertices ``sub`` (s,) at ``y`` (s, 3), the local
+    changes' tables at the phenotypes of ``shape`` (Anny blends one target per side, so each
+    change is linear on either side)."""
+    tri = body.faces[body.corr.face_ids[sub]]                          # (s, 3) Anny vertices
+    ids, loc = np.unique(tri, return_inverse=True)
+    loc = torch.from_numpy(loc.reshape(tri.shape))
+    bary = torch.from_numpy(body.corr.barycentrics[sub]).float()
+
+    def points(V):
+        V = torch.as_tensor(V, dtype=torch.float32)
+        return sum(V[..., loc[:, c], :] * bary[:, c, None] for c in range(3)).double().numpy()
+
+    return _Targets(y, ids, points, body.local_tables(shape, ids=ids))
+
+
+def _best_build(body: PosableBody, shape: dict, rv, R, t, tg: _Targets) -> dict:
     """``shape`` or the entry of the build grid (:data:`~.body.SHAPE_GRID` over weight,
     muscle and proportions, the rest of ``shape`` kept) whose body in the pose ``rv`` and
-    placement (R, t) lies nearest the targets ``y`` (s, 3), by mean distance."""
-    rows, V = body.builds(shape, rv, ids, POSE_SHAPE_GRID, first=True)
-    X = anny_to_template(points(V)) @ R.T + t                            # (B, s, 3)
-    return rows[int(np.argmin(np.linalg.norm(X - y, axis=2).mean(1)))]
+    placement (R, t) lies nearest the targets ``tg``, by mean distance."""
+    rows, V = body.builds(shape, rv, tg.ids, POSE_SHAPE_GRID, first=True)
+    X = anny_to_template(tg.points(V)) @ R.T + t                         # (B, s, 3)
+    return rows[int(np.argmin(np.linalg.norm(X - tg.y, axis=2).mean(1)))]
 
 
 @dataclass(frozen=True)
