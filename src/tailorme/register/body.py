@@ -38,7 +38,7 @@ import torch
 from ..core.template import Template
 from ..mesh.geometry import vertex_normals
 from ..population.correspondence import (N_ANNY, anny_model, anny_to_template, correspondence,
-                                         posed, reference_phenotype, rest_model,
+                                         reference_phenotype, rest_model,
                                          vertex_subset)
 from ..population.anny_import import import_roma
 from ..population.pose import pose_rig
@@ -444,13 +444,15 @@ class PosableBody:
         A = (W @ T[:, :3, :].reshape(len(T), 12)).reshape(-1, 3, 4)
         return torch.einsum("nij,nj->ni", A[:, :, :3], rest_v) + A[:, :, 3], A[:, :, :3], T
 
-    def exact(self, shape: dict, pose: torch.Tensor):
-        """Anny's own forward pass: (vertices (n, 3) float64, bone transforms (104, 4, 4))."""
-        phen, local = self._inputs([shape])
+    def exact(self, shape: dict, poses: torch.Tensor):
+        """Anny's own forward pass of ``shape`` in the poses ``poses`` (B, 104, 4, 4) (its rest
+        model, kinematics and skinning, one rest shape for all): (vertices (B, n, 3)
+        float64, bone transforms (B, 104, 4, 4) float64)."""
+        v, bp = self.rest(shape)
         with torch.no_grad():
-            out = posed(self.model, phen, pose, local, batch=1, outputs=True)
-            T, _ = self.model.get_bone_transforms(pose, out["rest_bone_poses"])
-        return out["vertices"][0].double().numpy(), T[0].double()
+            T, _ = self.model.get_bone_transforms(poses, bp.expand(len(poses), -1, -1, -1))
+            V = self.model.get_skinned_vertices(v.expand(len(poses), -1, -1), T)
+        return V.double().numpy(), T.double()
 
 
 def posable_body(template: Template, sex: str) -> PosableBody:
@@ -519,8 +521,7 @@ def fit_body(body: PosableBody, points: np.ndarray, normals: np.ndarray, oriente
                                                  floor, log)
     history = history + more
     pose = body.pose_tensor(rv.detach())
-    V_fit, T_fit = body.exact(shape, pose)
-    V_st, T_st = body.exact(shape, body.base)
+    (V_fit, V_st), (T_fit, T_st) = body.exact(shape, torch.cat([pose, body.base]))
     rvn = rv.double().numpy()
     angles = group_angles_deg(body.group_of, rvn)
     report = {"shape": {k: round(v, 4) for k, v in body.anny_values(shape).items()},

@@ -242,8 +242,7 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
                                                 steps - POSE_RACE)
         history = history + more
     pose = body.pose_tensor(rv.detach())
-    V_fit, T_fit = body.exact(shape, pose)
-    V_st, T_st = body.exact(shape, body.base)
+    (V_fit, V_st), (T_fit, T_st) = body.exact(shape, torch.cat([pose, body.base]))
     rvn = rv.double().numpy()
     angles = group_angles_deg(body.group_of, rvn)
     report = {"pose_difference_deg": angles, "mean_distance_mm_per_step": history,
