@@ -214,7 +214,9 @@ def reference_phenotype(sex: str, target_height: float | None = None) -> dict[st
         target_height = float(np.ptp(load_template().mean_skin[:, 1]))
     key = (sex, round(float(target_height), 6))
     if key not in _REF:
-        model = anny_model()
+        # Anny's dense LBS: a process that registers one scan imports and loads no Warp
+        # (0.7 s on 2 cores; the same vertices within 3e-7 m)
+        model = anny_model(skinning="lbs")
         base = dict(gender=gender, age=REFERENCE_AGE, muscle=0.5, weight=0.5, proportions=0.5)
 
         def err(h):
