@@ -157,7 +157,7 @@ def test_register_cli_writes_skin_in_scan_and_json(tmp_path, template, raw_scan)
     assert next(s for s in starts if s["kept"])["cost"] == min(s["cost"] for s in starts)
     # then the knee's and the elbow's place along the limb, in passes of shrinking steps:
     # per pass its own and four moved splits, the lowest cost kept
-    from tailorme.register.body import SPLIT_STEPS
+    from tailorme.register.body_fit import SPLIT_STEPS
 
     # (a pass of step 0 is the fit's own refit alone)
     splits = doc["body_fit_limb_splits"]

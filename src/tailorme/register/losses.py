@@ -1,5 +1,5 @@
 """Robust closest-point losses between a posable body's points and a scan (scan
-registration, :mod:`tailorme.register.body`): the Gauss-Newton normal equations of both-way
+registration, :mod:`tailorme.register.body_fit`): the Gauss-Newton normal equations of both-way
 point-to-plane pairs with Geman-McClure weights and the floor, a robust chamfer for coarse
 grids, and trimmed rigid ICP. Plain (n, 3) arrays in the canonical scan frame (metres)."""
 

@@ -43,7 +43,8 @@ from ..mesh.closest import NearestFaces
 from ..mesh.geometry import face_normals, vertex_normals
 from ..mesh.nricp import nricp
 from ..population.correspondence import placement_map, template_to_anny, to_template
-from .body import fit_body, posable_body
+from .body import posable_body
+from .body_fit import fit_body
 from .unpose import fit_pose_to_skin, standing_map
 from .frontend import axis_name, orient_normals, prepare
 

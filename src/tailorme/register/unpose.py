@@ -65,7 +65,7 @@ POSE_ELBOW_GRID = (0.0, 20.0, 40.0)
 #: this-many-th target; the winner goes on on all of them (see ``bench/README.md``).
 POSE_COARSE = 4
 #: Largest change per step (rotation rad, translation m, phenotype, local change): the
-#: registration's :data:`~.body.MAX_STEP` with 2.5x / 2x the shape steps. The known
+#: registration's :data:`~.body_fit.MAX_STEP` with 2.5x / 2x the shape steps. The known
 #: correspondence makes the shape nearly linear here, and from the reference body the
 #: registration's steps crept 4-5 mm a step (4 female test skins: 7-9 steps, 1.5-2.1 s);
 #: these take 5 (about 1.0 s) to the same mean distance (within 0.01 mm) and standing skin
