@@ -78,11 +78,14 @@ def test_sample_command(tmp_path):
 
 
 def test_sample_interrupted_keeps_the_bodies_written(tmp_path):
-    """Ctrl-C (SIGINT) stops at once: exit 130, one line, every body written so far valid."""
+    """Ctrl-C (SIGINT) stops at once: exit 130, one line, every body written so far valid.
+    The command starts with SIGINT's default action, as from a terminal (a suite started in
+    the background by a shell inherits it ignored, and so would the command)."""
     out = tmp_path / "s"
     p = subprocess.Popen([*CLI, "sample", "--n", "50", "-o", str(out), "--no-bones",
                           "--format", "ply", "--json", str(tmp_path / "s.json")],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         t0 = time.monotonic()
         while not (out / "sample0000.json").exists():
