@@ -121,8 +121,11 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
     topology, metres, +y up: least squares on one template vertex per :data:`POSE_VOXEL`
     through the known template <-> Anny
     correspondence (each vertex a fixed barycentric point of an Anny triangle, its normal
-    offset taken off the target). At most ``steps`` Gauss-Newton steps, fewer once a step
-    gains less than :data:`POSE_TOL`. -> :class:`~.body.BodyFit` (canonical frame: the skin's)."""
+    offset taken off the target). From a Procrustes placement and the arm grid
+    (:data:`POSE_ARM_GRID`), the runs of :data:`POSE_GRIDS` race on every
+    :data:`POSE_COARSE`-th target for :data:`POSE_RACE` steps; the nearest goes on on all of
+    them. At most ``steps`` Gauss-Newton steps, fewer once a step gains less than
+    :data:`POSE_TOL`. -> :class:`~.body.BodyFit` (canonical frame: the skin's)."""
     from .frontend import voxel_pick
 
     t_start = time.perf_counter()
