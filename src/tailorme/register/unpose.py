@@ -138,8 +138,8 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
     shape.update({k: float(v) for k, v in corr.phenotype.items() if k in body.params})
     rv = torch.zeros(len(body.bones), 3)
     # the targets: all of them, and every POSE_COARSE-th for the race and the build grid
-    fine = _targets(body, sub, y, shape)
-    coarse = _targets(body, sub[::POSE_COARSE], y[::POSE_COARSE], shape)
+    fine = _targets(body, sub, y, body.local_tables(shape, ids=_target_ids(body, sub)[0]))
+    coarse = _targets(body, sub[::POSE_COARSE], y[::POSE_COARSE], fine)
 
     # start: Procrustes of the reference body onto the skin
     v0, bp0 = body.rest(shape, coarse.ids)  # every rest shape: the vertices of the targets
@@ -269,20 +269,34 @@ class _Targets(NamedTuple):
     local: tuple
 
 
-def _targets(body: PosableBody, sub: np.ndarray, y: np.ndarray, shape: dict) -> _Targets:
-    """The :class:`_Targets` of the template vertices ``sub`` (s,) at ``y`` (s, 3), the local
-    changes' tables at the phenotypes of ``shape`` (Anny blends one target per side, so each
-    change is linear on either side)."""
+def _target_ids(body: PosableBody, sub: np.ndarray):
+    """The Anny vertices ``ids`` (n,) under the template vertices ``sub`` (s,) and each one's
+    triangle corners as rows of ``ids`` (s, 3)."""
     tri = body.faces[body.corr.face_ids[sub]]                          # (s, 3) Anny vertices
     ids, loc = np.unique(tri, return_inverse=True)
-    loc = torch.from_numpy(loc.reshape(tri.shape))
+    return ids, loc.reshape(tri.shape)
+
+
+def _targets(body: PosableBody, sub: np.ndarray, y: np.ndarray, local) -> _Targets:
+    """The :class:`_Targets` of the template vertices ``sub`` (s,) at ``y`` (s, 3); ``local``:
+    the local changes' tables (:meth:`~.body.PosableBody.local_tables`: Anny blends one target
+    per side, so each change is linear on either side) at these targets' Anny vertices, or
+    the :class:`_Targets` of a superset of ``sub`` whose tables hold them."""
+    ids, loc = _target_ids(body, sub)
+    if isinstance(local, _Targets):  # the rows of ids in the superset's tables
+        rows = np.minimum(np.searchsorted(local.ids, ids), len(local.ids) - 1)
+        if not np.array_equal(local.ids[rows], ids):
+            raise ValueError("the targets' Anny vertices are not all in the superset's")
+        rows = torch.from_numpy(rows)
+        local = (local.local[0][:, :, rows], local.local[1])
+    loc = torch.from_numpy(loc)
     bary = torch.from_numpy(body.corr.barycentrics[sub]).float()
 
     def points(V):
         V = torch.as_tensor(V, dtype=torch.float32)
         return sum(V[..., loc[:, c], :] * bary[:, c, None] for c in range(3)).double().numpy()
 
-    return _Targets(y, ids, points, body.local_tables(shape, ids=ids))
+    return _Targets(y, ids, points, local)
 
 
 def _best_build(body: PosableBody, shape: dict, rv, R, t, tg: _Targets) -> dict:

@@ -220,10 +220,13 @@ class Pipeline:
 
         # the extension (Fitter) of the fit as it stands waits for the pose step's outcome
         keep = self.fitter(skin, extend=False)
-        if outside_e(keep) <= self.unpose_above_mm:
-            keep = self.fitter.extend(keep, skin)
+        kept = outside_e(keep)
+        if kept <= self.unpose_above_mm:
+            extended = self.fitter.extend(keep, skin)  # (``keep`` itself where none is due)
+            if extended is not keep:
+                keep, kept = extended, outside_e(extended)
             return keep, None, 0.0, {"chosen": "keep",
-                                     "fit_error_outside_e_mm": {"keep": outside_e(keep)},
+                                     "fit_error_outside_e_mm": {"keep": kept},
                                      "skipped": f"the fit as it stands is within "
                                                 f"{self.unpose_above_mm:g} mm outside E"}
         from ..register.unpose import unpose_skin
@@ -234,7 +237,7 @@ class Pipeline:
         pose_s = time.perf_counter() - t0
         say("fit")
         standing = self.fitter(u.skin)
-        err = {"keep": outside_e(keep),
+        err = {"keep": kept,
                "standing": fit_errors_mm(self._in_scan_pose(standing.layers[0], standing,
                                                             u).skin,
                                          skin, self.template)["outside_e"]}
