@@ -12,8 +12,8 @@ import tailorme
 
 PACKAGE = Path(tailorme.__file__).resolve().parent
 # errors and cache sit under everything; each stage may import only from those before it.
-LAYERS = {"errors": 0, "cache": 0, "heap": 0, "mesh": 1, "core": 2, "population": 3, "register": 3.5,
-          "learn": 4, "shape": 5, "report": 5.5, "app": 6, "__main__": 7}
+LAYERS = {"errors": 0, "cache": 0, "heap": 0, "threads": 0, "mesh": 1, "core": 2, "population": 3,
+          "register": 3.5, "learn": 4, "shape": 5, "report": 5.5, "app": 6, "__main__": 7}
 MAX_LINES = 650
 
 

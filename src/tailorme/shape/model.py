@@ -64,10 +64,14 @@ class TailorMe:
         weights are frozen: a fit's backward then flows to the code only (no weight gradients:
         a fifth less per fit step on 2 cores). Loading also lets the process heap keep freed
         blocks (:func:`tailorme.heap.keep_freed`: decodes reuse their activations instead of
-        page-faulting them in again; ``TAILORME_KEEP_HEAP=0`` leaves malloc alone)."""
+        page-faulting them in again; ``TAILORME_KEEP_HEAP=0`` leaves malloc alone) and numpy's
+        BLAS use one thread beside torch's (:func:`tailorme.threads.one_blas_thread`: the pose
+        step 1.8x faster on 2 cores; ``TAILORME_BLAS_THREADS=0`` leaves it alone)."""
         from ..heap import keep_freed
+        from ..threads import one_blas_thread
 
         keep_freed()
+        one_blas_thread()
         template = template or load_template()
         ck = load_checkpoint(model_path(model), template, device=device)
         ck.model.requires_grad_(False)
