@@ -220,7 +220,28 @@ def _check(cond: bool, folder: Path, what: str) -> None:
                                     f"data/ folder of {UPSTREAM}")
 
 
+#: The arrays of :class:`Template` read from its files (besides ``path`` and ``hash``).
+_FIELDS = ("skin_faces", "mean_skin", "mean_wrap", "wrap_faces", "prism_faces", "full_to_cut",
+           "cut_to_full", "excluded", "locked", "head", "hands", "toes", "back_of_head",
+           "mouth", "body", "mirror_pairs", "mirror_weights", "wrap_shrink")
+
+
 def _load(folder: Path) -> Template:
+    """The template of ``folder``: its files parsed once, then the arrays from the cache
+    (keyed by the files' bytes; parsing the text files took 0.13 s of every command)."""
+    from ..cache import cached_arrays
+
+    digest = _hash_files(folder)
+    a = cached_arrays("template", (digest, "template-1"), lambda: _parse(folder), mmap=False)
+    t = Template(path=folder, hash=digest, **{k: a[k] for k in _FIELDS})
+    for sex in ("male", "female"):  # (Template.template_wrap: read from the same cache)
+        t.derived(("template_wrap", sex), lambda: a[f"template_wrap_{sex}"])
+    return t
+
+
+def _parse(folder: Path) -> dict[str, np.ndarray]:
+    """The arrays of :data:`_FIELDS` and the artist's full wraps, read from ``folder`` and
+    checked."""
     skin = read_mesh(folder / "mean_male_skin.off")
     wrap = read_mesh(folder / "mean_male_skel.off")
     _check(skin.vertices.shape == (N_SKIN, 3) and skin.faces.shape == (N_SKIN_FACES, 3),
@@ -251,9 +272,12 @@ def _load(folder: Path) -> Template:
     _check(np.array_equal(union, excluded), folder, "head | hands | toes differs from E")
     pairs = read_ndar(folder / "head_mirror_weights.mat")
     _check(pairs.shape[0] == 3, folder, "head_mirror_weights.mat must be a 3 x n matrix")
-    return Template(
-        path=folder,
-        hash=_hash_files(folder),
+    wraps = {f"template_wrap_{sex}": read_mesh(folder / f"template_{sex}_skel.off").vertices
+             for sex in ("male", "female")}
+    for name, v in wraps.items():
+        _check(v.shape == (N_SKIN, 3), folder, f"{name[len('template_wrap_'):]}'s template "
+               "wrap must have 23752 vertices")
+    return dict(
         skin_faces=skin.faces,
         mean_skin=skin.vertices,
         mean_wrap=wrap.vertices,
@@ -272,4 +296,5 @@ def _load(folder: Path) -> Template:
         mirror_pairs=np.rint(pairs[:2].T).astype(np.int64),
         mirror_weights=pairs[2].astype(np.float64),
         wrap_shrink=read_vw(folder / "wrap_shrinking.vw", N_SKIN),
+        **wraps,
     )

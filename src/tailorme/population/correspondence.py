@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from ..cache import cache_path, input_key
+from ..cache import cache_path, cached_arrays, input_key
 from ..errors import InvalidInputError, TailorMeError
 from ..core.io import atomic_path
 from ..core.sex import Sex
@@ -237,24 +237,28 @@ def reference_phenotype(sex: str, target_height: float | None = None) -> dict[st
 
 
 def _parts(model=None) -> dict:
-    """Vertex/face groups of the Anny mesh: components, hands, toes, eyes, mouth, teeth
-    (the same for every variant of the model: without ``model``, any one this process has
-    built, so that a posable body's process builds no second Anny)."""
-    if "parts" in _PARTS:
-        return _PARTS["parts"]
-    if model is None:
-        model = next(iter(_MODELS.values()), None) or anny_model()
+    """Vertex/face groups of the Anny mesh: components, hands, toes, eyes, mouth, teeth (the
+    same for every variant of the model; on disk, keyed by Anny's version: its face
+    segmentation is decoded from an image, 0.1 s of every pose step)."""
+    if "parts" not in _PARTS:
+        key = (import_anny().__version__, "anny-parts-1")
+        _PARTS["parts"] = cached_arrays("anny_parts", key, lambda: _build_parts(model), False)
+    return _PARTS["parts"]
+
+
+def _build_parts(model=None) -> dict[str, np.ndarray]:
+    # without ``model``: any one this process has built (a posable body's builds no second)
+    model = model if model is not None else next(iter(_MODELS.values()), None) or anny_model()
     from anny.face_segmentation import get_face_segmentation_mask
     from scipy.sparse.csgraph import connected_components
 
     F = model.faces.cpu().numpy().astype(np.int64)
-    n = N_ANNY
-    _, comp = connected_components(adjacency(F, n), directed=False)
+    _, comp = connected_components(adjacency(F, N_ANNY), directed=False)
     sizes = np.bincount(comp)
     fcomp = comp[F[:, 0]]
     body = int(sizes.argmax())
     dom = model.vertex_bone_indices.cpu().numpy()[
-        np.arange(n), model.vertex_bone_weights.cpu().numpy().argmax(1)]
+        np.arange(N_ANNY), model.vertex_bone_weights.cpu().numpy().argmax(1)]
     labels = np.array(model.bone_labels)[dom]
     hand = np.array([lb.startswith(HAND_BONES) for lb in labels])
     toe = np.char.startswith(labels, "toe")
@@ -263,15 +267,14 @@ def _parts(model=None) -> dict:
         (fcomp != body) & ~teeth)
     mouth = get_face_segmentation_mask(model, ["mouth_cavity"]).cpu().numpy()
     masked = eyes | mouth | teeth | toe[F].any(1)
-    masked_v = np.zeros(n, bool)
-    masked_v[F[masked].ravel()] = True
-    _PARTS["parts"] = dict(
+    masked_v = np.isin(np.arange(N_ANNY), F[masked])
+    return dict(
         faces=F, body_faces=np.flatnonzero(fcomp == body), target_faces=np.flatnonzero(~teeth),
         masked_faces=masked, body_v=np.flatnonzero(comp == body),
         cover=np.flatnonzero((comp == body) & ~masked_v),
         hands=np.flatnonzero(hand),
-        arm_bones=np.array([i for i, b in enumerate(model.bone_labels) if b.startswith(ARM_BONES)]))
-    return _PARTS["parts"]
+        arm_bones=np.array([i for i, b in enumerate(model.bone_labels)
+                            if b.startswith(ARM_BONES)], dtype=np.int64))
 
 
 def _similarity(X, Y, body):

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..cache import cached_arrays
 from ..errors import InvalidInputError
 from ..core.layers import Layers, check_points
 from ..core.measure import measure_batch
@@ -117,7 +118,8 @@ class EditConfig:
 
 def nearest_bone_part(template) -> np.ndarray:
     """(23752,) index into ``template.bones.parts`` of the bone nearest each vertex of the
-    artist's male full wrap (skin numbering): the template's segmentation into bones."""
+    artist's male full wrap (skin numbering): the template's segmentation into bones (on
+    disk, keyed by the template: building it took 0.08 s of every fit)."""
     def build():
         from scipy.spatial import cKDTree
 
@@ -128,9 +130,10 @@ def nearest_bone_part(template) -> np.ndarray:
             pts.append(bones.vertices[v])
             owner.append(np.full(len(v), k))
         tree = cKDTree(np.concatenate(pts))
-        return np.concatenate(owner)[tree.query(template.template_wrap("male"))[1]]
+        return {"part": np.concatenate(owner)[tree.query(template.template_wrap("male"))[1]]}
 
-    return template.derived(("edit", "nearest_bone_part"), build)
+    return template.derived(("edit", "nearest_bone_part"), lambda: np.asarray(cached_arrays(
+        "bone_parts", (template.hash, "nearest-bone-part-1"), build, mmap=False)["part"]))
 
 
 def _parts_named(template, prefixes) -> list[int]:
