@@ -155,3 +155,28 @@ def test_atomic_writes_have_normal_permissions(tmp_path, template):
     umask = os.umask(0)
     os.umask(umask)
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+
+
+def test_cached_arrays_are_the_parsed_files(tmp_path, monkeypatch, template):
+    """The template's arrays come from the cache (keyed by its files' bytes): the same as
+    parsing the files, in a fresh cache and from it; a corrupt copy is refused, not cached."""
+    import tailorme.core.template as T
+
+    monkeypatch.setenv("TAILORME_CACHE", str(tmp_path / "cache"))
+    parsed = T._parse(template.path)
+    for _ in range(2):  # built, then read
+        t = T._load(template.path)
+        for k in T._FIELDS:
+            a = getattr(t, k)
+            assert a.dtype == parsed[k].dtype and np.array_equal(a, parsed[k]), k
+        for sex in ("male", "female"):
+            assert np.array_equal(t.template_wrap(sex), parsed[f"template_wrap_{sex}"])
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for name in T.REQUIRED_FILES:
+        (bad / name).write_bytes((template.path / name).read_bytes())
+    (bad / "template_female_skel.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    with pytest.raises(TemplateNotFoundError, match="female's template wrap"):
+        T._load(bad)
+    with pytest.raises(TemplateNotFoundError):  # still refused: nothing was cached for it
+        T._load(bad)
