@@ -29,7 +29,7 @@ BAD = [  # (arguments; "{scan}", "{out}", "{file}", "{dir}" filled in), words of
     (["measure", "{scan}", "--bogus"], ["No such option: --bogus"]),
     (["fitt"], ["No such command 'fitt'"]),
     (["population"], ["missing command", "build"]),
-    (["sample", "-o", "{out}", "--n", "abc"], ["--n", "integer"]),
+    (["sample", "-o", "{out}", "--n", "abc"], ["--n", "int"]),
     (["sample", "-o", "{out}", "--n", "0"], ["--n must be between 1 and 100000, got 0"]),
     (["sample", "-o", "{out}", "--n", "-1"], ["--n must be between 1 and 100000"]),
     (["sample", "-o", "{out}", "--scale", "nan"], ["--scale"]),
