@@ -23,8 +23,13 @@ Cold columns (``tailorme fit`` run as a user runs it, a new process each time, w
   (on-disk operators, numba's compiled kernels); ``cold_fit_keep_s`` the same with
   ``--pose keep`` (no pose step: what a scan that fits within 5 mm as it stands costs);
 * ``cold_fit_posed_s``: the same on a scan that takes the pose step (a synthetic Anny body
-  with its arms raised 45 degrees, ``--posed-runs``; ``posed_scan_pose_step`` says whether
-  it did and the step's seconds in the process);
+  with its arms raised 45 degrees, ``--posed-runs``), the step in its child process beside
+  the model's load (``tailorme.app.pose_child``); ``cold_fit_posed_in_process_s``
+  alternated with it, the step in the command's process (``TAILORME_POSE_CHILD=0``);
+  ``posed_scan_pose_step`` says whether it was taken, where, the step's seconds and the
+  command's wait for it;
+* ``python_bytecode``: whether tailorme's modules were compiled (``PYTHONDONTWRITEBYTECODE``
+  set and no ``.pyc``: every command compiles them, 0.25 s);
 * ``first_ever_fit_s``: one run with an empty ``$TAILORME_CACHE`` and ``$NUMBA_CACHE_DIR``
   (everything built and compiled; ``--no-first-ever`` skips it);
 * ``folder_s_per_scan``: ``tailorme fit FOLDER`` on ``--folder`` scans in one call (one
@@ -103,11 +108,21 @@ def cold_runs(a, skins, template) -> dict:
         posed = synthetic_scan(template, a.sex, 0, yaw_deg=0.0, arm_abduction_deg=45.0)
         pscan = write_mesh(tmp / "posed.ply", posed.truth_posed, template.skin_faces)
         fit([pscan, "-o", tmp / "p", "--json", tmp / "p.json"])
-        out["cold_fit_posed_s"] = float(np.median([
-            fit([pscan, "-o", tmp / f"p{k}"]) for k in range(a.posed_runs)]))
+        # alternated: the pose step in its child process (the default) and in the command's
+        # own process after the fit as it stands (TAILORME_POSE_CHILD=0)
+        here = {"TAILORME_POSE_CHILD": "0"}
+        child, alone = [], []
+        for k in range(a.posed_runs):
+            child.append(fit([pscan, "-o", tmp / f"p{k}"]))
+            alone.append(fit([pscan, "-o", tmp / f"q{k}"], here))
+        out["cold_fit_posed_s"] = float(np.median(child))
+        out["cold_fit_posed_in_process_s"] = float(np.median(alone))
         doc = json.loads((tmp / "p.json").read_text())
         out["posed_scan_pose_step"] = {"taken": "pose" in doc,
-                                       "pose_s": doc["seconds_by_step"].get("pose")}
+                                       "in_child_process": doc.get("pose", {}).get(
+                                           "in_child_process", False),
+                                       "pose_wait_s": doc["seconds_by_step"].get("pose"),
+                                       "pose_step_s": doc.get("pose", {}).get("seconds")}
     if a.folder:
         folder = tmp / "folder"
         for k in range(a.folder):
@@ -115,6 +130,18 @@ def cold_runs(a, skins, template) -> dict:
         out["folder_scans"] = a.folder
         out["folder_s_per_scan"] = fit([folder, "-o", tmp / "of"]) / a.folder
     return out
+
+
+def _bytecode() -> dict:
+    """Whether the cold commands found tailorme's modules compiled: an editable install
+    compiles them on first import unless ``PYTHONDONTWRITEBYTECODE`` is set (some containers
+    set it; then every command compiles its ~45 modules again, 0.25 s on 2 cores)."""
+    import tailorme
+
+    src = os.path.dirname(tailorme.__file__)
+    n = sum(f.endswith(".pyc") for _, _, fs in os.walk(src) for f in fs)
+    return {"PYTHONDONTWRITEBYTECODE": os.environ.get("PYTHONDONTWRITEBYTECODE", ""),
+            "compiled_modules": n}
 
 
 def scans_of(args, model, template):
@@ -229,6 +256,7 @@ def main(argv=None) -> int:
                sex=model.sex, device=a.device, threads=torch.get_num_threads(),
                cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
                loadavg_1min=load0, loadavg_1min_after_cold=os.getloadavg()[0],
+               python_bytecode=_bytecode(),
                goals_s=GOALS, tradeoff=tradeoff, per_scan=rows)
     print(f"{'metric':<32}{'value':>12}{'goal':>10}")
     for k, v in res.items():
