@@ -23,11 +23,8 @@ Cold columns (``tailorme fit`` run as a user runs it, a new process each time, w
   (on-disk operators, numba's compiled kernels); ``cold_fit_keep_s`` the same with
   ``--pose keep`` (no pose step: what a scan that fits within 5 mm as it stands costs);
 * ``cold_fit_posed_s``: the same on a scan that takes the pose step (a synthetic Anny body
-  with its arms raised 45 degrees, ``--posed-runs``), the step in its child process beside
-  the model's load (``tailorme.app.pose_child``); ``cold_fit_posed_in_process_s``
-  alternated with it, the step in the command's process (``TAILORME_POSE_CHILD=0``);
-  ``posed_scan_pose_step`` says whether it was taken, where, the step's seconds and the
-  command's wait for it;
+  with its arms raised 45 degrees, ``--posed-runs``; ``posed_scan_pose_step`` says whether
+  it did and the step's seconds in the process);
 * ``python_bytecode``: whether tailorme's modules were compiled (``PYTHONDONTWRITEBYTECODE``
   set and no ``.pyc``: every command compiles them, 0.25 s);
 * ``first_ever_fit_s``: one run with an empty ``$TAILORME_CACHE`` and ``$NUMBA_CACHE_DIR``
@@ -108,21 +105,11 @@ def cold_runs(a, skins, template) -> dict:
         posed = synthetic_scan(template, a.sex, 0, yaw_deg=0.0, arm_abduction_deg=45.0)
         pscan = write_mesh(tmp / "posed.ply", posed.truth_posed, template.skin_faces)
         fit([pscan, "-o", tmp / "p", "--json", tmp / "p.json"])
-        # alternated: the pose step in its child process (the default) and in the command's
-        # own process after the fit as it stands (TAILORME_POSE_CHILD=0)
-        here = {"TAILORME_POSE_CHILD": "0"}
-        child, alone = [], []
-        for k in range(a.posed_runs):
-            child.append(fit([pscan, "-o", tmp / f"p{k}"]))
-            alone.append(fit([pscan, "-o", tmp / f"q{k}"], here))
-        out["cold_fit_posed_s"] = float(np.median(child))
-        out["cold_fit_posed_in_process_s"] = float(np.median(alone))
+        out["cold_fit_posed_s"] = float(np.median([
+            fit([pscan, "-o", tmp / f"p{k}"]) for k in range(a.posed_runs)]))
         doc = json.loads((tmp / "p.json").read_text())
         out["posed_scan_pose_step"] = {"taken": "pose" in doc,
-                                       "in_child_process": doc.get("pose", {}).get(
-                                           "in_child_process", False),
-                                       "pose_wait_s": doc["seconds_by_step"].get("pose"),
-                                       "pose_step_s": doc.get("pose", {}).get("seconds")}
+                                       "pose_s": doc["seconds_by_step"].get("pose")}
     if a.folder:
         folder = tmp / "folder"
         for k in range(a.folder):

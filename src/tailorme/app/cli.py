@@ -289,25 +289,13 @@ def _batch_or_one(command: str, skins: list[Path], out: Path, json_path, allow_p
 def _scan_job(command: str, template, card, sex, register: bool, pose: str, fmt: str, run,
               describe):
     """The ``one`` of :func:`_batch_or_one` for ``fit`` / ``edit``: read (and register) the
-    scan, ``run(pipe, scan, progress, unpose, pose_step)`` -> Outcome, write its meshes;
-    ``describe(oc)`` -> (its line, the table a single scan prints, what a batch line adds).
-    A single scan that may take the pose step starts it in a child process before the model
-    loads (:mod:`.pose_child`)."""
+    scan, ``run(pipe, scan, progress, unpose)`` -> Outcome, write its meshes; ``describe(oc)``
+    -> (its line, the table a single scan prints, what a batch line adds)."""
     def one(get_pipe, path: Path, folder: Path, single: bool):
-        from .pose_child import PoseStepChild
-
         scan, report = _load_scan(path, template, sex, register)
-        unpose = _unpose(pose, report)
-        step = PoseStepChild.start(scan, template, card.sex) if single and unpose else None
-        try:
-            pipe = get_pipe()
-            if step is not None:
-                step.share_cores()
-            oc = _run_job(pipe, lambda p: run(pipe, scan, p, unpose, step), path.name,
-                          not single)
-        finally:
-            if step is not None:
-                step.cancel()
+        pipe = get_pipe()
+        oc = _run_job(pipe, lambda p: run(pipe, scan, p, _unpose(pose, report)), path.name,
+                      not single)
         line, table, tail = describe(oc)
         if single:
             typer.echo(f"{command}: {line}", err=True)
@@ -341,9 +329,8 @@ def fit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="SC
                 format_table(oc.after), "")
 
     one = _scan_job("fit", template, card, sex, not no_register, pose, fmt,
-                    lambda pipe, scan, p, unpose, step: pipe.fit(scan, progress=p,
-                                                                 unpose=unpose,
-                                                                 pose_step=step), describe)
+                    lambda pipe, scan, p, unpose: pipe.fit(scan, progress=p, unpose=unpose),
+                    describe)
     return _batch_or_one("fit", skins, out, json_path, allow_poor, t0,
                          lambda: _pipeline(card, device, method, collisions), one)
 
@@ -414,9 +401,8 @@ def edit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="S
                 f"; edit off by at most {abs(worst):.1f} mm")
 
     one = _scan_job("edit", template, card, sex, not no_register, pose, fmt,
-                    lambda pipe, scan, p, unpose, step: pipe.edit(scan, request, progress=p,
-                                                                  unpose=unpose,
-                                                                  pose_step=step), describe)
+                    lambda pipe, scan, p, unpose: pipe.edit(scan, request, progress=p,
+                                                            unpose=unpose), describe)
     return _batch_or_one("edit", skins, out, json_path, allow_poor, t0,
                          lambda: _pipeline(card, device, method, collisions,
                                            edit=EditConfig(hold=hold, local=local)), one)

@@ -13,7 +13,6 @@ which puts a result (a fit, an edit) back into the skin's own pose.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -329,26 +328,6 @@ class Unposed:
         A = self.align
         x = (np.asarray(standing, dtype=np.float64) - A[:3, 3]) @ A[:3, :3]
         return self.map.to_posed(x)
-
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        """Plain arrays (the report as a JSON string), e.g. for ``np.savez``; the inverse of
-        :meth:`from_arrays`."""
-        m = self.map
-        return {"skin": self.skin, "align": self.align, "posed_body": m.posed_body,
-                "standing_body": m.standing_body, "rotations": m.rotations,
-                "fit_rotation": m.fit_rotation, "frame": m.frame,
-                "report": np.array(json.dumps(self.report))}
-
-    @classmethod
-    def from_arrays(cls, a) -> "Unposed":
-        """The :class:`Unposed` of :meth:`to_arrays`' arrays (a mapping, e.g. an ``np.load``
-        of a ``.npz`` with ``allow_pickle=False``)."""
-        f = {k: np.asarray(a[k]) for k in
-             ("skin", "align", "posed_body", "standing_body", "rotations", "fit_rotation",
-              "frame")}
-        smap = StandingMap(f["posed_body"], f["standing_body"], f["rotations"],
-                           f["fit_rotation"], f["frame"])
-        return cls(f["skin"], smap, f["align"], json.loads(str(a["report"])))
 
 
 def unpose_skin(skin: np.ndarray, template: Template, sex: str, *,

@@ -201,12 +201,9 @@ class Pipeline:
         _ = self.editor.stitcher
         return self
 
-    def _fit(self, skin: np.ndarray, say, unpose: bool | None = None, pose_step=None):
+    def _fit(self, skin: np.ndarray, say, unpose: bool | None = None):
         """(fit result, the :class:`~tailorme.register.unpose.Unposed` map or None, seconds of
-        the pose step, pose report or None) of one scan. ``pose_step``: this scan's pose step
-        started by the caller (``result()`` -> its ``Unposed``, ``cancel()`` where it is not
-        due: the CLI runs it in a child process beside the model's load and the fit as it
-        stands, ``tailorme.app.pose_child``); None: run here.
+        the pose step, pose report or None) of one scan.
 
         With ``unpose`` the scan is fitted both as it stands and in the standing pose, and the
         fit with the lower mean skin error outside E (in the scan's pose, the fit's own L1
@@ -217,8 +214,6 @@ class Pipeline:
         (:data:`KEEP_EXTENSION_BELOW`; ``keep_extended`` in the report)."""
         say("fit")
         if not (self.unpose if unpose is None else unpose):
-            if pose_step is not None:
-                pose_step.cancel()
             return self.fitter(skin), None, 0.0, None
         def outside_e(res):  # a fit of the scan as it stands: its error outside E, mm
             return fit_errors_mm(res.layers[0].skin, res.target[0], self.template)["outside_e"]
@@ -227,8 +222,6 @@ class Pipeline:
         keep = self.fitter(skin, extend=False)
         kept = outside_e(keep)
         if kept <= self.unpose_above_mm:
-            if pose_step is not None:
-                pose_step.cancel()
             extended = self.fitter.extend(keep, skin)  # (``keep`` itself where none is due)
             if extended is not keep:
                 keep, kept = extended, outside_e(extended)
@@ -240,9 +233,8 @@ class Pipeline:
 
         say("pose")
         t0 = time.perf_counter()
-        u = (pose_step.result() if pose_step is not None else
-             unpose_skin(np.asarray(skin, dtype=np.float64), self.template, self.model.sex))
-        pose_s = time.perf_counter() - t0  # (with ``pose_step``: the wait for it)
+        u = unpose_skin(np.asarray(skin, dtype=np.float64), self.template, self.model.sex)
+        pose_s = time.perf_counter() - t0
         say("fit")
         standing = self.fitter(u.skin)
         err = {"keep": kept,
@@ -269,14 +261,12 @@ class Pipeline:
         wrap = u.to_posed(full)[self.template.cut_to_full]
         return Layers(wrap, u.to_posed(layers.skin + shift))
 
-    def fit(self, skin: np.ndarray, progress=None, unpose: bool | None = None,
-            pose_step=None) -> Outcome:
+    def fit(self, skin: np.ndarray, progress=None, unpose: bool | None = None) -> Outcome:
         """Fit one scan (23752, 3) m; the output skin is the scan, post-processed.
-        ``unpose`` (default: the pipeline's) for this scan only; ``pose_step``: its pose step,
-        started by the caller (see :meth:`_fit`)."""
+        ``unpose`` (default: the pipeline's) for this scan only."""
         say = progress or (lambda step: None)
         t0 = time.perf_counter()
-        res, u, pose_s, pose = self._fit(np.asarray(skin), say, unpose, pose_step)
+        res, u, pose_s, pose = self._fit(np.asarray(skin), say, unpose)
         t1 = time.perf_counter()
         decoded = self._in_scan_pose(res.layers[0], res, u)
         scan = res.target[0] if u is None else np.asarray(skin, dtype=np.float64)
@@ -294,13 +284,13 @@ class Pipeline:
                        pose=pose, fitted=decoded)
 
     def edit(self, skin: np.ndarray, request: EditRequest, progress=None,
-             unpose: bool | None = None, pose_step=None) -> Outcome:
-        """Fit ``skin``, apply ``request`` by delta manipulation, post-process (``unpose``,
-        ``pose_step``: as in :meth:`fit`)."""
+             unpose: bool | None = None) -> Outcome:
+        """Fit ``skin``, apply ``request`` by delta manipulation, post-process (``unpose``:
+        as in :meth:`fit`)."""
         say = progress or (lambda step: None)
         self.model.card.check_request(request)  # before the fit, not after it
         t0 = time.perf_counter()
-        res, u, pose_s, pose = self._fit(np.asarray(skin), say, unpose, pose_step)
+        res, u, pose_s, pose = self._fit(np.asarray(skin), say, unpose)
         t1 = time.perf_counter()
         say("edit")
         ed = self.editor(res.code[0], request, scan=res.target[0], stitch_head=False)
