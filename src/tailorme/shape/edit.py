@@ -132,8 +132,8 @@ def nearest_bone_part(template) -> np.ndarray:
         tree = cKDTree(np.concatenate(pts))
         return {"part": np.concatenate(owner)[tree.query(template.template_wrap("male"))[1]]}
 
-    return template.derived(("edit", "nearest_bone_part"), lambda: np.asarray(cached_arrays(
-        "bone_parts", (template.hash, "nearest-bone-part-1"), build, mmap=False)["part"]))
+    return template.derived(("edit", "nearest_bone_part"), lambda: cached_arrays(
+        "bone_parts", (template.hash, "nearest-bone-part-1"), build, mmap=False)["part"])
 
 
 def _parts_named(template, prefixes) -> list[int]:
