@@ -191,21 +191,26 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
         the build grid tried before the steps ``grid_at`` (on the coarse targets);
         ``first``: :func:`evaluate` of the start, when known: (the best (distance, R, t, rv,
         shape), mm per step, whether it settled)."""
-        history, best, scale, backed = [], None, 1.0, False
+        history, best, scale, backed, at_best = [], None, 1.0, False, None
         for it in range(n):
             if it in grid_at and not backed:
                 shape = _best_build(body, shape, rv, R, t, coarse)
-            X, Jx = first if it == 0 and first is not None else evaluate(tg, R, t, rv, shape)
+            if backed:  # back at the best after a step that made it worse: known already
+                X, Jx = at_best
+            else:
+                X, Jx = first if it == 0 and first is not None else evaluate(tg, R, t, rv,
+                                                                             shape)
             r = X - tg.y
             dist = float(np.linalg.norm(r, axis=1).mean())
             history.append(round(1000 * dist, 3))
             if best is None or dist <= best[0]:  # (equal: the best again, after a step back)
                 if best is not None and dist < best[0]:
                     scale = min(1.0, 1.5 * scale)
-                # (not right after a step back: that re-evaluates the best, whose half step is
+                # (not right after a step back: that revisits the best, whose half step is
                 # still to be tried)
                 settled = best is not None and not backed and best[0] - dist < POSE_TOL
                 best, backed = (dist, R.copy(), t.copy(), rv.clone(), dict(shape)), False
+                at_best = (X, Jx)
                 if settled:  # converged: a further step moves it by less than 0.05 mm
                     return best, history, True
             else:  # the step made it worse: back to the best, half the step
