@@ -310,7 +310,8 @@ def test_posable_body_soles_are_both_feet_facing_down(template):
 def test_posable_body_jacobian_is_the_derivative_of_the_posed_vertices(template):
     """The closed-form rotation columns of :meth:`PosableBody.jacobian` and its shape columns
     against central differences of the posed vertices (:meth:`PosableBody.batch`), at the
-    standing pose and at a pose 0.3 rad away on every joint."""
+    standing pose and at a pose 0.3 rad away on every joint; the bone transforms it returns
+    are :meth:`PosableBody.skin`'s."""
     import torch
 
     from tailorme.register.body import posable_body
@@ -323,9 +324,13 @@ def test_posable_body_jacobian_is_the_derivative_of_the_posed_vertices(template)
     gen = torch.Generator().manual_seed(0)
     for scale in (0.0, 0.3):
         rv = scale * torch.randn(len(body.bones), 3, generator=gen)
-        x, J = body.jacobian(rv, lin, ids)
+        x, J, T = body.jacobian(rv, lin, ids)
         assert J.shape == (k + m, len(ids), 3)
         assert torch.allclose(x, body.batch(rv[None], lin[0], lin[2], ids)[0], atol=1e-6)
+        # its bone transforms are those of the pose: they blend into the skinning rotations
+        _, A, T1 = body.skin(lin[0], lin[2], body.pose_tensor(rv), ids)
+        assert torch.allclose(T, T1, atol=1e-6)
+        assert torch.allclose(body.blend(T, ids)[:, :, :3], A, atol=1e-6)
         h = 2e-3
         E = torch.eye(k).reshape(k, -1, 3) * h
         fd = (body.batch(rv + E, lin[0], lin[2], ids) - body.batch(rv - E, lin[0], lin[2], ids)

@@ -337,10 +337,11 @@ class PosableBody:
         return rows, V.double().numpy()
 
     def jacobian(self, rv: torch.Tensor, lin, ids: np.ndarray, h: float = 1e-3):
-        """Posed vertices ``ids`` (n, 3) (Anny frame) and their Jacobian (P, n, 3) with
-        respect to the rotation vectors ``rv`` (k, 3, flattened: P's first 3k rows) and the
-        m shape offsets of the linearisation ``lin`` (:meth:`linearise` restricted to
-        ``ids``, extended by local changes), at offsets 0.
+        """Posed vertices ``ids`` (n, 3) (Anny frame), their Jacobian (P, n, 3) with respect
+        to the rotation vectors ``rv`` (k, 3, flattened: P's first 3k rows) and the m shape
+        offsets of the linearisation ``lin`` (:meth:`linearise` restricted to ``ids``,
+        extended by local changes), at offsets 0, and the bone transforms (104, 4, 4) there
+        (for :meth:`blend`).
 
         Rotations in closed form: turning joint j by a small angle about the world axis w
         turns the bones at and below it about its posed head c_j, so a vertex moves by
@@ -363,7 +364,8 @@ class PosableBody:
         axes = (W[0, self.parents, :3, :3] @ U.transpose(1, 2) @ self.gp.transpose(1, 2)
                 @ _left_jacobian(rv.reshape(k, 3)))                       # (k, 3, 3): columns
         Jr = torch.linalg.cross(axes.transpose(1, 2)[None], arm[:, :, None, :])  # (n, k, 3, 3)
-        return V[0], torch.cat([Jr.reshape(n, 3 * k, 3).transpose(0, 1), (V[1:] - V[:1]) / h])
+        return (V[0], torch.cat([Jr.reshape(n, 3 * k, 3).transpose(0, 1), (V[1:] - V[:1]) / h]),
+                T0)
 
     def arm_axes(self, side: str) -> tuple[np.ndarray, np.ndarray]:
         """World axes (Anny frame) of arm abduction (+ raises) and elbow flexion (+ flexes)
@@ -396,9 +398,14 @@ class PosableBody:
         frame), their (n, 3, 3) blended rotations and the (104, 4, 4) bone transforms."""
         T, _ = self.model.get_bone_transforms(pose, rest_bp[None])
         T = T[0]
-        W = self.dense_weights if ids is None else self.dense_weights[ids]
-        A = (W @ T[:, :3, :].reshape(len(T), 12)).reshape(-1, 3, 4)
+        A = self.blend(T, ids)
         return torch.einsum("nij,nj->ni", A[:, :, :3], rest_v) + A[:, :, 3], A[:, :, :3], T
+
+    def blend(self, T: torch.Tensor, ids: np.ndarray | None = None) -> torch.Tensor:
+        """(n, 3, 4) each vertex's (or each of ``ids``') blend of the bone transforms ``T``
+        (104, 4, 4) with Anny's weights: its skinning transform, rotation part first."""
+        W = self.dense_weights if ids is None else self.dense_weights[ids]
+        return (W @ T[:, :3, :].reshape(len(T), 12)).reshape(-1, 3, 4)
 
     def exact(self, shape: dict, poses: torch.Tensor):
         """Anny's own forward pass of ``shape`` in the poses ``poses`` (B, 104, 4, 4) (its rest

@@ -215,8 +215,8 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=Non
             lin = (v_ph + torch.einsum("k,knj->nj", coef, dV),  dV,
                    bp_ph + torch.einsum("k,kxij->xij", coef, dP), dP)
             with torch.no_grad():
-                V, J = body.jacobian(rv, lin, ids)
-                A = body.skin(lin[0], lin[2], body.pose_tensor(rv), ids)[1]
+                V, J, T0 = body.jacobian(rv, lin, ids)
+                A = body.blend(T0, ids)[:, :, :3]   # the skinning rotations, for the normals
             X = anny_to_template(V.double().numpy()) @ R.T + t
             Jx = anny_to_template(J.double().numpy()) @ R.T            # (P, n, 3)
             N = anny_to_template(np.einsum("nij,nj->ni", A.double().numpy(), n_rest)) @ R.T

@@ -182,7 +182,7 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
         dP = torch.cat([dP_ph, side[:, None, None, None] * lt_p[0]
                         - (1 - side)[:, None, None, None] * lt_p[1]])
         with torch.no_grad():
-            V, J = body.jacobian(rv, (v_ph, dV, bp_ph, dP), ids)
+            V, J, _ = body.jacobian(rv, (v_ph, dV, bp_ph, dP), ids)
         return (anny_to_template(tg.points(V)) @ R.T + t,
                 anny_to_template(tg.points(J)) @ R.T)
 
