@@ -240,6 +240,25 @@ def test_bodies_unlike_the_posable_body_meet_the_real_scan_bar(template, case):
     assert row["clean_surface_to_template_outside_e"]["mean_mm"] <= 1.5
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_chamfers_of_an_arm_grid_are_each_bodys_chamfer_bit_for_bit(seed):
+    """:func:`~tailorme.register.losses.chamfers` (the fixed points queried once, the moved
+    ones searched within the fixed points' distance) gives each body's own chamfer exactly,
+    whether the moved points pass near the scan or far from it, and with none or all moved."""
+    from tailorme.register.losses import NEAR_FIXED, ScanPoints, chamfer, chamfers
+
+    rng = np.random.default_rng(seed)
+    scan = ScanPoints(rng.random((400, 3)), np.tile([0.0, 1.0, 0.0], (400, 1)), True)
+    body = rng.random((300, 3)) * [1.0, 1.0, 0.1]
+    share = (0.0, 0.1, 0.3, 1.0, 0.2, 0.05)[seed]
+    moved = rng.random(300) < share
+    Xs = np.repeat(body[None], 9, axis=0)
+    reach = 10 * NEAR_FIXED if seed % 2 else NEAR_FIXED   # moves past the bound, or within
+    Xs[:, moved] += rng.normal(0.0, reach, (9, int(moved.sum()), 3))
+    for sigma in (0.03, 0.1):
+        assert chamfers(Xs, scan, sigma) == [chamfer(X, scan, sigma) for X in Xs]
+
+
 def test_scan_surface_pulls_over_bulges_not_over_holes():
     """A vertex farther than HOLE_NEAR from the scan is over a hole when the closest scan
     point is off its normal (the hole's rim), and pulled when it lies along it (a bulge the

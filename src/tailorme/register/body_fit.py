@@ -30,7 +30,7 @@ from ..mesh.geometry import vertex_normals
 from ..population.correspondence import anny_to_template, reference_phenotype
 from .body import (LOCAL_PRIOR, PHEN_PRIOR, PHENOTYPES, POSE_PRIOR, SHAPE_GRID, BodyFit,
                    PosableBody, group_angles_deg, rotvec_matrix)
-from .losses import ScanPoints, chamfer, floor_centre, normal_equations, rigid_icp
+from .losses import ScanPoints, chamfer, chamfers, floor_centre, normal_equations, rigid_icp
 
 #: (robust scale m, Gauss-Newton steps, local changes free) of the fit's rounds; the shape
 #: is re-linearised at the start of each.
@@ -181,7 +181,7 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=Non
         RV, grid = body.arm_grid(rv, side)
         with torch.no_grad():
             V = body.batch(RV, rest_v, rest_bp, ids).double().numpy()
-        sc = [chamfer(anny_to_template(v) @ R0.T + t0, coarse) for v in V]
+        sc = chamfers(anny_to_template(V) @ R0.T + t0, coarse)
         rv = RV[int(np.argmin(sc))].clone()
         if log:
             log(f"arm {side}: abduction {np.degrees(grid[int(np.argmin(sc))]).round(0)} "

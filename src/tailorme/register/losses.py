@@ -13,6 +13,10 @@ from scipy.spatial import cKDTree
 FLOOR_BAND, FLOOR_WEIGHT = 0.004, 5.0
 #: Weight of the point-to-point part of a closest-point residual (the rest is point-to-plane).
 POINT_WEIGHT = 0.2
+#: :func:`chamfers`: scan points with a fixed body point this near (m) search the moved points
+#: this far only (the 27 poses of an arm grid: 2 cm 88 ms, unbounded 149 ms, each pose on
+#: its own 198 ms).
+NEAR_FIXED = 0.02
 
 
 def normal_equations(X: np.ndarray, Jx: np.ndarray, N: np.ndarray, scan: "ScanPoints",
@@ -88,12 +92,45 @@ class ScanPoints:
         self.tree = cKDTree(points)
 
 
+def _gm(d: np.ndarray, sigma: float) -> float:
+    """Mean Geman-McClure cost (0..1) of distances ``d``."""
+    return (d ** 2 / (d ** 2 + sigma ** 2)).mean()
+
+
 def chamfer(X: np.ndarray, scan: ScanPoints, sigma: float = 0.03) -> float:
     """Symmetric robust chamfer (Geman-McClure, 0..2) of body points X (n, 3) and the scan."""
     d1 = scan.tree.query(X)[0]
     d2 = cKDTree(X).query(scan.p)[0]
-    rho = lambda d: (d ** 2 / (d ** 2 + sigma ** 2)).mean()  # noqa: E731
-    return float(rho(d1) + rho(d2))
+    return float(_gm(d1, sigma) + _gm(d2, sigma))
+
+
+def chamfers(Xs: np.ndarray, scan: ScanPoints, sigma: float = 0.03) -> list[float]:
+    """:func:`chamfer` of each of G bodies Xs (G, n, 3) that differ in some points only (the
+    arm grid turns one arm), the same values bit for bit at about 0.4x the time: the points
+    equal in all G are queried once, and a scan point's nearest body point is the nearer of
+    its nearest fixed and its nearest moved one, the latter searched no farther than the
+    former (:data:`NEAR_FIXED` for the scan points that near a fixed point, which are most)."""
+    Xs = np.asarray(Xs)
+    fixed = (Xs == Xs[:1]).all(axis=(0, 2))
+    moved = ~fixed
+    if not fixed.any() or not moved.any():
+        return [chamfer(X, scan, sigma) for X in Xs]
+    d1 = np.empty(Xs.shape[1])
+    d1[fixed] = scan.tree.query(Xs[0, fixed])[0]
+    d2_fixed = cKDTree(Xs[0, fixed]).query(scan.p)[0]
+    near = d2_fixed <= NEAR_FIXED
+    far_bound = float(d2_fixed[~near].max()) if (~near).any() else 0.0
+    d2, out = d2_fixed.copy(), []
+    for X in Xs:
+        d1[moved] = scan.tree.query(X[moved])[0]
+        tree = cKDTree(X[moved])
+        # any bound >= a point's fixed distance leaves min(fixed, moved) exact
+        for rows, bound in ((near, NEAR_FIXED), (~near, far_bound)):
+            if rows.any():
+                d2[rows] = np.minimum(d2_fixed[rows],
+                                      tree.query(scan.p[rows], distance_upper_bound=bound)[0])
+        out.append(float(_gm(d1, sigma) + _gm(d2, sigma)))
+    return out
 
 
 def rigid_icp(X: np.ndarray, scan: ScanPoints, iters: int = 15):
