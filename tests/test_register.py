@@ -326,6 +326,33 @@ def test_posable_body_soles_are_both_feet_facing_down(template):
     assert len(body.sole) < 0.05 * len(body.fit_ids)
 
 
+def test_posable_body_fit_ring_gives_the_whole_bodys_rows_and_normals(template):
+    """The body fit linearises only at :attr:`PosableBody.fit_ring`: the rows of its fit
+    vertices and their rest normals are the whole body's (bit for bit on the machine it was
+    written on: a column subset of Anny's blend; within float32 rounding anywhere)."""
+    import torch
+
+    from tailorme.mesh.geometry import vertex_normals
+    from tailorme.register.body import posable_body
+
+    body = posable_body(template, "female")
+    ring, at, faces = body.fit_ring
+    assert np.array_equal(ring[at], body.fit_ids) and len(ring) < 0.7 * len(body.weights)
+    shape = {**body.corr.phenotype, **{k: 0.0 for k in body.local}, "muscle": 0.3}
+    v, dV, bp, dP = body.linearise(shape)
+    vr, dVr, bpr, dPr = body.linearise(shape, ids=ring)
+    assert torch.allclose(vr[at], v[body.fit_ids], rtol=0, atol=1e-6)
+    assert torch.allclose(dVr[:, at], dV[:, body.fit_ids], rtol=0, atol=1e-4)
+    assert torch.allclose(bpr, bp, rtol=0, atol=1e-6)
+    assert torch.allclose(dPr, dP, rtol=0, atol=1e-4)
+    whole = vertex_normals(v.double().numpy(), body.faces, weighting="area")[body.fit_ids]
+    ours = vertex_normals(vr.double().numpy(), faces, weighting="area")[at]
+    assert np.abs(ours - whole).max() < 1e-5
+    # not the whole body's faces: a fit vertex's normal would then miss some of its own
+    part = vertex_normals(vr.double().numpy(), faces[: len(faces) // 2], weighting="area")[at]
+    assert np.abs(part - whole).max() > 0.1
+
+
 def test_posable_body_jacobian_is_the_derivative_of_the_posed_vertices(template):
     """The closed-form rotation columns of :meth:`PosableBody.jacobian` and its shape columns
     against central differences of the posed vertices (:meth:`PosableBody.batch`), at the

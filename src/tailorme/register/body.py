@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -204,6 +205,16 @@ class PosableBody:
         ny = vertex_normals(allp, self.faces, weighting="area")[self.fit_ids, 1]
         y = allp[self.fit_ids, 1]
         self.sole = np.flatnonzero((y < allp[:, 1].min() + SOLE_BAND) & (ny < -0.5))
+
+    @cached_property
+    def fit_ring(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ring (r,), at (f,), faces (m, 3)): the Anny vertices of the faces around
+        :attr:`fit_ids` (55 % of the body), where each fit vertex is among them, and those
+        faces in the ring's numbering, in Anny's order: a fit vertex's normal from them is its
+        normal on the whole body, bit for bit."""
+        around = np.isin(self.faces, self.fit_ids).any(axis=1)
+        ring, inv = np.unique(self.faces[around], return_inverse=True)
+        return ring, np.searchsorted(ring, self.fit_ids), inv.reshape(-1, 3)
 
     # shape -----------------------------------------------------------------------------------
     def anny_values(self, shape: dict) -> dict:

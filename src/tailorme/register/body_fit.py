@@ -201,10 +201,13 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=Non
     c = np.array([shape.get(k, 0.0) for k in body.local])   # local changes, signed
     history = []
     for sigma, iters, local in rounds:
-        v_ph, dV_ph, bp_ph, dP_ph = body.linearise(shape)
-        n_rest = vertex_normals(v_ph.double().numpy(), body.faces, weighting="area")[ids]
-        v_ph = v_ph[ids]
-        dV = torch.cat([dV_ph[:, ids], tv[0][0], tv[0][1]])   # (6 + 2L, n, 3)
+        # linearised at the corners of the faces around the fit's vertices only (its rows
+        # are the whole body's bit for bit), which give their rest normals
+        ring, at, ring_faces = body.fit_ring
+        v_ph, dV_ph, bp_ph, dP_ph = body.linearise(shape, ids=ring)
+        n_rest = vertex_normals(v_ph.double().numpy(), ring_faces, weighting="area")[at]
+        v_ph = v_ph[at]
+        dV = torch.cat([dV_ph[:, at], tv[0][0], tv[0][1]])    # (6 + 2L, n, 3)
         dP = torch.cat([dP_ph, tv[1][0], tv[1][1]])
         p0 = np.array([shape[k] for k in PHENOTYPES])
         dph = np.zeros(n_ph)
