@@ -43,6 +43,13 @@ def test_frames_round_trip_and_handedness():
     assert np.linalg.det(C._FRAME) == pytest.approx(1.0)
     t = torch.as_tensor(x)
     assert torch.allclose(C.anny_to_template(t), torch.as_tensor(C.anny_to_template(x)))
+    # exact, batched, every dtype kept: the (x, z, -y) turn is a signed permutation
+    for a in (np.random.default_rng(1).normal(size=(4, 7, 3)), np.arange(12).reshape(4, 3),
+              np.float32([[0.0, -0.0, 2.5]])):
+        turned = C.anny_to_template(a)
+        assert turned.dtype == a.dtype and turned.shape == a.shape
+        assert np.array_equal(turned, np.stack([a[..., 0], a[..., 2], -a[..., 1]], axis=-1))
+        assert np.array_equal(C.template_to_anny(turned), a)
 
 
 def test_reference_phenotype_is_adult_and_template_tall(template):
