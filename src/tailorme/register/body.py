@@ -208,10 +208,10 @@ class PosableBody:
 
     @cached_property
     def fit_ring(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(ring (r,), at (f,), faces (m, 3)): the Anny vertices of the faces around
-        :attr:`fit_ids` (55 % of the body), where each fit vertex is among them, and those
-        faces in the ring's numbering, in Anny's order: a fit vertex's normal from them is its
-        normal on the whole body, bit for bit."""
+        """(ring (r,), at (n,), faces (m, 3)): the Anny vertices of the faces around the n
+        :attr:`fit_ids` (55 % of the body), the rows of ``ring`` that are the fit vertices,
+        and those faces in the ring's numbering, in Anny's order: a fit vertex's normal from
+        them is its normal on the whole body, bit for bit."""
         around = np.isin(self.faces, self.fit_ids).any(axis=1)
         ring, inv = np.unique(self.faces[around], return_inverse=True)
         return ring, np.searchsorted(ring, self.fit_ids), inv.reshape(-1, 3)

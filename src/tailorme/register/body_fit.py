@@ -221,7 +221,8 @@ def _gauss_newton(body, scan, coarse, shape, R0, t0, rounds, floor, log, rv0=Non
                 V, J, T0 = body.jacobian(rv, lin, ids)
                 A = body.blend(T0, ids)[:, :, :3]   # the skinning rotations, for the normals
             X = anny_to_template(V.double().numpy()) @ R.T + t
-            Jx = anny_to_template(J).double().numpy() @ R.T  # (P, n, 3); turned in torch: 4x
+            # (P, n, 3); turned in torch before the float64 copy: exact, 4x faster than after
+            Jx = anny_to_template(J).double().numpy() @ R.T
             N = anny_to_template(np.einsum("nij,nj->ni", A.double().numpy(), n_rest)) @ R.T
             N /= np.linalg.norm(N, axis=1, keepdims=True)
             H, g, cost = normal_equations(X, Jx, N, scan, sigma,
