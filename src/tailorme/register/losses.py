@@ -64,16 +64,24 @@ def normal_equations(X: np.ndarray, Jx: np.ndarray, N: np.ndarray, scan: "ScanPo
     b = np.zeros((n, 3))
     np.add.at(b, bi, np.einsum("pij,pj->pi", outer, d))
     used = np.flatnonzero(M[:, 0, 0] + M[:, 1, 1] + M[:, 2, 2] > 0)
-    q = X[used] - X.mean(0)
-    Jp = np.empty((len(used), 3, 6 + len(Jx)))
-    Jp[:, :, :3] = -skew(q)                                      # d(x)/d(dw) = -[q]x
-    Jp[:, :, 3:6] = np.eye(3)
-    Jp[:, :, 6:] = Jx[:, used].transpose(1, 2, 0)
+    Jp = placed_jacobian(X[used] - X.mean(0), Jx[:, used])
     K = M[used] @ Jp
     P = Jp.shape[2]
     H = Jp.reshape(-1, P).T @ K.reshape(-1, P)
     g = Jp.reshape(-1, P).T @ b[used].reshape(-1)
     return H, g, cost
+
+
+def placed_jacobian(q: np.ndarray, Jx: np.ndarray) -> np.ndarray:
+    """(n, 3, 6 + P) Jacobian of points at ``q`` (n, 3) from the centroid, with respect to a
+    small rotation about the centroid (d x / d w = -[q]x), a translation, then the P
+    columns of ``Jx`` (P, n, 3): the unknowns of both Gauss-Newton fits of the posable body
+    (this module's :func:`normal_equations` and :mod:`.unpose`'s pose fit)."""
+    Jp = np.empty((len(q), 3, 6 + len(Jx)))
+    Jp[:, :, :3] = -skew(q)
+    Jp[:, :, 3:6] = np.eye(3)
+    Jp[:, :, 6:] = Jx.transpose(1, 2, 0)
+    return Jp
 
 
 def skew(q: np.ndarray) -> np.ndarray:

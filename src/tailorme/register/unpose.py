@@ -28,7 +28,7 @@ from ..population.correspondence import (anny_to_template, placement_map, templa
 from .body import (LOCAL_PRIOR, PHEN_PRIOR, PHENOTYPES, POSE_PRIOR, SHAPE_GRID, BodyFit,
                    PosableBody, group_angles_deg, posable_body, rotvec_matrix,
                    unpose_matrices)
-from .losses import skew
+from .losses import placed_jacobian
 
 #: Gauss-Newton steps of :func:`fit_pose_to_skin`.
 POSE_STEPS = 10
@@ -218,10 +218,7 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
                 R, t, rv, shape, scale = R.copy(), t.copy(), rv.clone(), dict(shape), 0.5 * scale
                 backed = True
                 continue
-            q = X - X.mean(0)
-            Jp = np.empty((len(X), 3, 6 + len(Jx)))
-            Jp[:, :, :3], Jp[:, :, 3:6] = -skew(q), np.eye(3)
-            Jp[:, :, 6:] = Jx.transpose(1, 2, 0)
+            Jp = placed_jacobian(X - X.mean(0), Jx)
             Jf = Jp.reshape(-1, Jp.shape[2]) / np.sqrt(len(X))
             H, g = Jf.T @ Jf, Jf.T @ (r.reshape(-1) / np.sqrt(len(X)))
             now = np.array([shape[k] for k in names])
