@@ -135,7 +135,10 @@ def test_pose_rig_rotates_the_bones_it_names(template, corr_cache):
     rig = pose_rig(template, "male", model)
     assert np.array_equal(rig.pose(None, 2)[1], corr.pose)
     zero = {k: 0.0 for k in pose_names()}
-    assert np.allclose(rig.pose(zero, 1)[0], corr.pose, atol=1e-12)
+    # zero angles give the template pose to float32 precision: the chain's rotations are the
+    # float32 pose's, orthonormal to ~1e-7 (its transpose is its inverse to that; 1.2e-7 off
+    # on one AMD EPYC machine, exact on others)
+    assert np.allclose(rig.pose(zero, 1)[0], corr.pose, atol=1e-6)
     i = rig.index
 
     def heads(angles):
