@@ -22,6 +22,11 @@ def about_x(deg):
     return np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
 
 
+def about_z(deg):
+    a = math.radians(deg)
+    return np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+
+
 def refused(skin, template, *words):
     with pytest.raises(InvalidInputError) as info:
         align_skin(skin, template, name="scan.ply")
@@ -72,6 +77,33 @@ def test_shuffled_vertices_are_refused(template):
     idx = rng.choice(len(m), len(m) // 10, replace=False)
     part[idx] = m[np.roll(idx, 1)]
     refused(part, template, "vertex order")
+
+
+def test_order_check_counts_broken_edges_whatever_the_pose_and_units(template):
+    """An edge is broken at 10 times its mean-skin length scaled to the body: none on the mean
+    skin however it is scaled, turned or moved, next to none with an arm swung 90 degrees
+    about the shoulder (a pose the old bound on the whole skin's Procrustes residual, 0.3,
+    refused: 0.39), which tilts nothing; a swap of 1 % of the vertices breaks about 2 % of the
+    edges and is refused."""
+    from tailorme.core.align import ORDER_BROKEN_EDGES, broken_edges
+
+    m = template.mean_skin
+    assert broken_edges(m, template) == 0.0
+    assert broken_edges(m @ yaw(33).T * 1000 + 5, template) == 0.0
+    # the left arm (x > 0.19 m above the legs) swung down about the shoulder, blended over 8 cm
+    pivot = np.array([0.19, 1.36, 0.0])
+    w = (np.clip((m[:, 0] - 0.19) / 0.08, 0.0, 1.0) * (m[:, 1] > 0.7))[:, None]
+    posed = (1 - w) * m + w * (pivot + (m - pivot) @ about_z(-90).T)
+    assert broken_edges(posed, template) < 1e-4
+    _, rep = align_skin(posed, template)  # the up axis from the trunk and legs: no tilt
+    assert rep["warnings"] == [] and rep["tilt_deg"] < 1e-6, rep
+    rng = np.random.default_rng(3)
+    part = m.copy()
+    idx = rng.choice(len(m), len(m) // 100, replace=False)
+    part[idx] = m[np.roll(idx, 1)]
+    assert 0.015 < broken_edges(part, template) < 0.025 and ORDER_BROKEN_EDGES < 0.015
+    msg = refused(part, template, "vertex order", "% of the template's edges", "registered")
+    assert "1.9 %" in msg or "2.0 %" in msg, msg
 
 
 @pytest.mark.parametrize("flip, words", [

@@ -429,3 +429,29 @@ def test_unpose_skin_removes_the_arm_pose_and_inverts(template):
     assert np.abs(u.map.to_standing(u.map.to_posed(
         (moved - u.align[:3, 3]) @ u.align[:3, :3])) - (moved - u.align[:3, 3]) @ u.align[:3, :3]
     ).max() < 1e-9
+
+
+def test_fit_of_a_registered_skin_with_the_arms_hanging_or_overhead(tmp_path, template):
+    """A skin in template topology whose arms hang at its sides (45 degrees below the
+    template's; the old vertex-order bound on the Procrustes residual, 0.3, refused it as
+    "not in the template's vertex order") or are raised overhead is accepted; ``tailorme fit``
+    takes the pose step, fits within 7 mm outside E (measured 5.3 mm; 25.5 mm as it stands)
+    and leaves no crossings."""
+    from tailorme.core.align import align_skin
+
+    up = synthetic_scan(template, "female", 5, yaw_deg=0.0, arm_abduction_deg=150.0)
+    s = synthetic_scan(template, "female", 5, yaw_deg=0.0, arm_abduction_deg=0.0)
+    # the up axis comes from the trunk and legs: one arm overhead and one hanging tilt nothing
+    # (on the whole skin: 9.9 degrees; the body itself leans 1.5)
+    left = (template.mean_skin[:, 0] > 0)[:, None]
+    for body in (up.truth_posed, s.truth_posed, np.where(left, up.truth_posed, s.truth_posed)):
+        _, rep = align_skin(body, template)
+        assert rep["tilt_deg"] < 2.0 and rep["warnings"] == [], rep
+    scan = write_mesh(tmp_path / "hanging.ply", s.truth_posed, template.skin_faces)
+    res = run("fit", scan, "-o", tmp_path / "o", "--json", tmp_path / "f.json")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "f.json").read_text())
+    assert doc["pose"]["chosen"] == "standing", doc["pose"]
+    assert max(abs(doc["pose"]["pose_difference_deg"][k]) for k in ("arm_l", "arm_r")) > 30
+    assert doc["fit_error_mm"]["outside_e"] < 7.0 and doc["quality"]["passed"], doc["quality"]
+    assert doc["intersections"] == 0 and doc["wrap_vertices_outside_skin"] == 0

@@ -3,18 +3,27 @@
 The fit (paper section 6.5) starts from "a registered surface scan conforming to our skin layer
 topology" in the template's frame (metres, +y up, facing +z); the paper is silent on checking
 or placing it, so this module is ours. A user's skin shares the template's topology (vertex
-``i`` is mean vertex ``i``), so a Procrustes fit through that fixed correspondence tells at
-once whether the file can be fitted at all, before any model is loaded:
+``i`` is mean vertex ``i``), so its edges and a Procrustes fit through that fixed
+correspondence tell at once whether the file can be fitted at all, before any model is loaded:
 
-1. **Vertex order.** The best similarity transform (scale, rotation or reflection, translation)
-   leaves a residual relative to the body's size. A registered body of any shape and standing
-   pose stays below about 0.1 (model samples at 1.5 SD: 0.03-0.09); a file whose vertices are
-   not in the template's order is near 1. Above :data:`ORDER_RESIDUAL` the file is refused.
+1. **Vertex order.** On the template's edges: a vertex that is not where the template's
+   order puts it pulls its edges across the body. An edge counts as broken when it is over
+   :data:`ORDER_EDGE_FACTOR` times its length on the mean skin, both scaled to the body's
+   size; a file with more than :data:`ORDER_BROKEN_EDGES` of its edges broken is refused.
+   Pose and shape barely stretch edges, so this does not depend on the pose: the worst edge
+   of 200 population skins, of synthetic bodies with the arms from hanging to overhead and
+   of two registered raw scans (one at Anny's heaviest) was 2.8-8.9 times its length, none
+   over 10; a random order breaks 98.6 % of the edges, 1 % of the vertices swapped 1.9 %.
+   The best similarity transform's residual over the whole skin is no such measure: it grows
+   with the arm pose (0.05 at the template's, 0.31-0.36 with the arms hanging, 0.51
+   overhead, against 0.45 with 10 % of the vertices swapped).
 2. **Units and stature.** The height is the body's extent along the model's vertical after the
    best rotation, so it does not depend on how the file is turned. A height that is plausible
    in centimetres, millimetres or inches is refused with the conversion to apply; any other
    height outside :data:`STATURE_RANGE_M` is refused as implausible.
-3. **Orientation.** A reflection fitting better than every rotation means a mirrored body (or
+3. **Orientation.** The best similarity transform of the trunk and legs (the skin outside E
+   and off the arms, :data:`ARM_HALF_WIDTH`, so that no arm pose tilts it) gives the body's
+   up axis. A reflection fitting better than every rotation means a mirrored body (or
    one with its y axis flipped); a best rotation that tilts the up axis by more than
    :data:`MAX_TILT_DEG` means a body lying down, upside down or in a z-up file. Each is refused
    with the coordinate change that fixes it.
@@ -41,8 +50,19 @@ import numpy as np
 from ..errors import InvalidInputError
 from .template import N_SKIN, Template
 
-#: Largest accepted similarity-Procrustes residual, relative to the mean skin's RMS radius.
-ORDER_RESIDUAL = 0.3
+#: An edge over this many times its length on the mean skin (both scaled to the body's size;
+#: template edges shorter than their median length count as that long) is broken.
+ORDER_EDGE_FACTOR = 10.0
+#: Largest accepted share of broken edges (0.5 %: about 60 vertices out of place).
+ORDER_BROKEN_EDGES = 0.005
+#: The similarity fit that finds the body's up axis and mirroring runs on the skin outside E
+#: and off the arms (:func:`_trunk`): arms are the mean skin's vertices farther than this
+#: share of its height from the midline (0.17 m) and above this share of it (0.7 m). On the
+#: whole skin the arm pose tilted the up axis: a synthetic body (truth upright) came out
+#: 1.8 degrees tilted with the arms hanging, 5.1 overhead, 9.9 with one arm each way; on the
+#: trunk and legs 1.5-1.6 degrees every time.
+ARM_HALF_WIDTH = 0.103
+CROTCH = 0.39
 #: Plausible adult stature in metres (issue-level bound for the model's population).
 STATURE_RANGE_M = (1.2, 2.3)
 #: Farthest accepted centroid from the origin, in body sizes (there float64 coordinates keep
@@ -116,6 +136,46 @@ def _kabsch(x: np.ndarray, m: np.ndarray):
     return out
 
 
+def _edges(template: Template) -> tuple[np.ndarray, np.ndarray]:
+    """The skin's unique edges (E, 2) and their lengths on the mean skin (E,) m, those shorter
+    than the median raised to it (so a sliver's edge is not broken by a millimetre)."""
+    def build():
+        from ..mesh.geometry import edges  # numba's import only where a skin is checked
+
+        e = edges(template.skin_faces)
+        m = template.mean_skin
+        length = np.linalg.norm(m[e[:, 0]] - m[e[:, 1]], axis=1)
+        return e, np.maximum(length, np.median(length))
+
+    return template.derived(("align", "edges"), build)
+
+
+def _trunk(template: Template) -> np.ndarray:
+    """Indices of the skin vertices outside E and off the arms (on the mean skin, farther
+    than :data:`ARM_HALF_WIDTH` of its height from the midline above its crotch): the part of
+    a standing body that arm poses do not move."""
+    def build():
+        m = template.mean_skin
+        height, floor = float(np.ptp(m[:, 1])), float(m[:, 1].min())
+        arms = (np.abs(m[:, 0]) > ARM_HALF_WIDTH * height) & (m[:, 1] > floor + CROTCH * height)
+        return np.flatnonzero(~template.excluded_mask & ~arms)
+
+    return template.derived(("align", "trunk"), build)
+
+
+def broken_edges(x: np.ndarray, template: Template) -> float:
+    """Share of the template's edges that ``x`` (23752, 3) stretches over
+    :data:`ORDER_EDGE_FACTOR` times their mean-skin length, both scaled to the body's size
+    (RMS distance from the centroid): near 0 for a body in the template's vertex order in
+    any pose and units, near 1 for another order."""
+    e, length = _edges(template)
+    xc = x - _centroid(x)
+    mc = template.mean_skin - _centroid(template.mean_skin)
+    size = math.sqrt(float((xc * xc).sum()) / float((mc * mc).sum()))
+    stretch = np.linalg.norm(xc[e[:, 0]] - xc[e[:, 1]], axis=1) / (size * length)
+    return float(np.mean(stretch > ORDER_EDGE_FACTOR))
+
+
 def _orientation_problem(rotation: np.ndarray, mirrored: bool) -> str | None:
     """One sentence on what is wrong with a body whose best fit is ``rotation`` (3, 3)."""
     if mirrored:
@@ -171,16 +231,19 @@ def align_skin(skin: np.ndarray, template: Template, *, name: str = "skin",
             f"{name}: the body's centre is {np.abs(centre).max():.3g} units from the origin, "
             f"too far to keep its shape in floating point: move it near the origin")
     xc = xc / extent  # centred, largest magnitude 1
+    broken = broken_edges(xc, template)
+    if broken > ORDER_BROKEN_EDGES:
+        raise InvalidInputError(
+            f"{name}: the vertices are not in the template's vertex order ({100 * broken:.1f} % "
+            f"of the template's edges are stretched over {ORDER_EDGE_FACTOR:g} times their "
+            f"length, a registered body in any pose has none): the skin must be registered to "
+            f"the template first ({N_SKIN} vertices in the template's order)")
     mc = mean - mean.mean(axis=0)
-    (res_p, rot_p), (res_m, rot_m) = _kabsch(xc, mc)
+    trunk = _trunk(template)
+    xt, mt = xc[trunk], mean[trunk]
+    (res_p, rot_p), (res_m, rot_m) = _kabsch(xt - xt.mean(axis=0), mt - mt.mean(axis=0))
     mirrored = res_m < res_p
     residual, rotation = (res_m, rot_m) if mirrored else (res_p, rot_p)
-    if residual > ORDER_RESIDUAL:
-        raise InvalidInputError(
-            f"{name}: the vertices are not in the template's vertex order (no rigid fit maps "
-            f"them onto the template; residual {residual:.2f} of the body's size, a registered "
-            f"body stays below {ORDER_RESIDUAL}): the skin must be registered to the template "
-            f"first ({N_SKIN} vertices in the template's order)")
     height = float(np.ptp(xc @ rotation[1])) * extent
     problem = units_problem(height, *STATURE_RANGE_M)
     if problem is None:
@@ -204,7 +267,7 @@ def align_skin(skin: np.ndarray, template: Template, *, name: str = "skin",
                         f"+y is corrected")
     if residual > WARN_RESIDUAL:
         warnings.append(f"body is far from the template's shape (relative Procrustes residual "
-                        f"{residual:.2f}); check its registration")
+                        f"{residual:.2f} on the trunk and legs); check its registration")
     transform = np.eye(4)
     transform[:3, :3], transform[:3, 3] = r, t
     report = {
