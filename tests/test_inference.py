@@ -380,3 +380,32 @@ def test_unposing_removes_an_arm_pose_difference(model, monkeypatch):
     assert err["keep"] == keep.fit_errors_mm["outside_e"]
     assert err["keep"] <= standing.pose["fit_error_outside_e_mm"]["keep"]
     assert err["standing"] == standing.pose["fit_error_outside_e_mm"]["standing"]
+
+
+def test_either_sex_fits_each_scan_with_its_own_model(model, template):
+    """``--sex auto`` (EitherSex): a female and a male body, each decoded by its own model,
+    get their own model. As they stand each fits its model within 5 mm, so the other
+    model's fit stops at its first, unextended fit; with --pose keep both fit to the end."""
+    from tailorme.shape.model import TailorMe
+    from tailorme.shape.pipeline import EitherSex, Pipeline
+
+    male = TailorMe.load("male", template)
+    either = EitherSex({"female": Pipeline(model, unpose=True),
+                        "male": Pipeline(male, unpose=True)})
+    for sex, m in (("female", model), ("male", male)):
+        skin = m.decode_layers(m.sample(1, seed=5))[0].skin
+        chosen, fitted, report = either.pick(skin)
+        errors = report["fit_error_outside_e_mm"]
+        assert chosen == sex == report["chosen"] and "within 5 mm" in report["rule"], report
+        other = "male" if sex == "female" else "female"
+        assert errors[sex] == round(fitted.error_mm, 3) < 5.0 < errors[other], report
+        assert fitted.pose["chosen"] == "keep"
+        chosen, fitted, report = either.pick(skin, unpose=False)
+        assert chosen == sex and report["rule"].startswith("both models"), report
+        assert fitted.pose is None and report["fit_error_outside_e_mm"][other] > \
+            report["fit_error_outside_e_mm"][sex]
+    oc = either.fit(skin, unpose=False)
+    assert oc.sex["chosen"] == "male" and oc.summary()["sex"] == oc.sex
+    assert oc.post.intersections == 0 and oc.fit_errors_mm["outside_e"] < 5.0
+    with pytest.raises(ValueError):
+        EitherSex({"female": either.pipelines["female"]})

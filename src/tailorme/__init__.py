@@ -48,6 +48,7 @@ _EXPORTS = {
     "CollisionConfig": "tailorme.core.collision",
     "Pipeline": "tailorme.shape.pipeline",
     "Outcome": "tailorme.shape.pipeline",
+    "EitherSex": "tailorme.shape.pipeline",
     "export_body": "tailorme.shape.export",
 }
 

@@ -32,8 +32,8 @@ from .. import heap
 from ..errors import InvalidInputError
 from . import cli_learn, cli_register, cli_report, runner
 from .view import view_cmd
-from .options import (ALLOW_POOR, COLL, DEVICE, FORMAT, JSON, METHOD, MODEL, NO_REGISTER, POSE,
-                      POSES, SEX,
+from .options import (ALLOW_POOR, COLL, DEVICE, FIT_SEX, FORMAT, JSON, METHOD, MODEL,
+                      NO_REGISTER, POSE, POSES, SEX, FitSex,
                       Progress, check_choice, check_device, check_disk, check_format,
                       check_output_dir, check_output_file, check_range)
 
@@ -55,11 +55,14 @@ STAGES = {"fit": "fitting", "edit": "editing", "post": "post-processing",
 # shared steps
 
 
-def _load_scan(path: Path, template, sex: Sex | None = None, register: bool = False) -> tuple:
+def _load_scan(path: Path, template, sex: Sex | FitSex | None = None,
+               register: bool = False) -> tuple:
     """(skin (23752, 3) m, report dict) of a scan: checked and aligned to the model frame;
-    with ``sex`` and ``register``, a scan not in template topology is registered first."""
+    with ``sex`` and ``register``, a scan not in template topology is registered first (not
+    with ``--sex auto``: the registration fits a posable body of one sex)."""
     if sex is not None:
-        return cli_register.load_input(path, template, sex.value, register)
+        one = None if sex == FitSex.AUTO else Sex(sex.value).value
+        return cli_register.load_input(path, template, one, register)
     from ..core.meshio import load_scan
 
     scan = load_scan(path, template)
@@ -82,6 +85,25 @@ def _card(model: Optional[Path], sex: Sex):
     return card
 
 
+def _cards(model: Optional[Path], sex: FitSex) -> dict:
+    """``{sex: card}`` of the models ``fit`` / ``edit`` use: one, or both for ``auto``."""
+    if sex == FitSex.AUTO and model is not None:
+        raise InvalidInputError("--sex auto picks between the two shipped models: give "
+                                "--sex female or male with --model")
+    return {s.value: _card(model, s) for s in sex.sexes()}
+
+
+def _pipelines(cards: dict, device: str, method: str, collisions: str, edit=None):
+    """The :class:`~tailorme.shape.pipeline.Pipeline` of the one card, or for two (``--sex
+    auto``) their :class:`~tailorme.shape.pipeline.EitherSex`."""
+    pipes = {k: _pipeline(c, device, method, collisions, edit=edit) for k, c in cards.items()}
+    if len(pipes) == 1:
+        return next(iter(pipes.values()))
+    from ..shape.pipeline import EitherSex
+
+    return EitherSex(pipes)
+
+
 def _pipeline(card, device: str, method: str, collisions: str, bones: bool = True,
               edit=None):
     from ..core.template import load_template
@@ -99,6 +121,15 @@ def _pipeline(card, device: str, method: str, collisions: str, bones: bool = Tru
     return Pipeline(m, FitConfig(method=method),
                     PostConfig(collision=POST_COLLISION.replace(mode=collisions), bones=bones),
                     edit)
+
+
+def _sex_said(oc) -> str:
+    """``"male model (4.2 against 6.5 mm); "`` where ``--sex auto`` picked, else ``""``."""
+    if not oc.sex:
+        return ""
+    e, k = oc.sex["fit_error_outside_e_mm"], oc.sex["chosen"]
+    other = next(s for s in e if s != k)
+    return f"{k} model ({e[k]:.1f} against {e[other]:.1f} mm outside E); "
 
 
 def _write_outcome(out: Path, stem: str, oc, template, fmt: str) -> list[Path]:
@@ -286,8 +317,8 @@ def _batch_or_one(command: str, skins: list[Path], out: Path, json_path, allow_p
                       allow_poor)
 
 
-def _scan_job(command: str, template, card, sex, register: bool, pose: str, fmt: str, run,
-              describe):
+def _scan_job(command: str, template, cards: dict, sex, register: bool, pose: str, fmt: str,
+              run, describe):
     """The ``one`` of :func:`_batch_or_one` for ``fit`` / ``edit``: read (and register) the
     scan, ``run(pipe, scan, progress, unpose)`` -> Outcome, write its meshes; ``describe(oc)``
     -> (its line, the table a single scan prints, what a batch line adds)."""
@@ -300,6 +331,7 @@ def _scan_job(command: str, template, card, sex, register: bool, pose: str, fmt:
         if single:
             typer.echo(f"{command}: {line}", err=True)
         files = _write_outcome(folder, command, oc, template, fmt)
+        card = cards[oc.sex["chosen"]] if oc.sex else next(iter(cards.values()))
         doc = {**oc.summary(), "input": report, "model": str(card.path),
                "files": [str(f) for f in files]}
         return doc, table if single else f"{path.name}: {line}{tail}", oc.quality["problems"]
@@ -309,7 +341,7 @@ def _scan_job(command: str, template, card, sex, register: bool, pose: str, fmt:
 @app.command("fit")
 def fit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="SCAN"),
             out: Path = typer.Option(..., "-o", "--out", help="output folder"),
-            sex: Sex = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
+            sex: FitSex = FIT_SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
             fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
             collisions: str = COLL, allow_poor: bool = ALLOW_POOR,
             no_register: bool = NO_REGISTER, pose: str = POSE):
@@ -320,19 +352,19 @@ def fit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="SC
     t0 = time.perf_counter()
     _check_common(out, fmt, json_path, method, collisions, device)
     check_choice(pose, POSES, "--pose")
-    card, template = _card(model, sex), load_template()
+    cards, template = _cards(model, sex), load_template()
 
     def describe(oc):
-        return (f"skin MAE {oc.skin_mae_mm:.2f} mm ({oc.fit_errors_mm['outside_e']:.2f} mm "
+        return (f"{_sex_said(oc)}skin MAE {oc.skin_mae_mm:.2f} mm ({oc.fit_errors_mm['outside_e']:.2f} mm "
                 f"outside E) in {oc.seconds['fit']:.2f} s; post-processing "
                 f"{oc.seconds['post']:.2f} s; {oc.post.intersections} intersections",
                 format_table(oc.after), "")
 
-    one = _scan_job("fit", template, card, sex, not no_register, pose, fmt,
+    one = _scan_job("fit", template, cards, sex, not no_register, pose, fmt,
                     lambda pipe, scan, p, unpose: pipe.fit(scan, progress=p, unpose=unpose),
                     describe)
     return _batch_or_one("fit", skins, out, json_path, allow_poor, t0,
-                         lambda: _pipeline(card, device, method, collisions), one)
+                         lambda: _pipelines(cards, device, method, collisions), one)
 
 
 _MEAS_HELP = "change in metres (within +-4 population SD)"
@@ -369,7 +401,7 @@ def edit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="S
                                       "are held: auto, all or none"),
              local: bool = typer.Option(True, "--local/--global", help="confine arm and girth "
                                         "edits to their body region"),
-             sex: Sex = SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
+             sex: FitSex = FIT_SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
              fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
              collisions: str = COLL, allow_poor: bool = ALLOW_POOR,
              no_register: bool = NO_REGISTER, pose: str = POSE):
@@ -390,22 +422,23 @@ def edit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="S
     if not (request.changes or request.targets or request.latents):
         raise InvalidInputError("nothing to edit: give a measurement change, --target or "
                                 "--latent")
-    card, template = _card(model, sex), load_template()
-    card.check_request(request)
+    cards, template = _cards(model, sex), load_template()
+    for card in cards.values():
+        card.check_request(request)
 
     def describe(oc):
         worst = max(oc.edit_errors_mm.values(), key=abs, default=0.0)
-        return (f"fit {oc.seconds['fit']:.2f} s (skin MAE {oc.skin_mae_mm:.2f} mm), edit "
+        return (f"{_sex_said(oc)}fit {oc.seconds['fit']:.2f} s (skin MAE {oc.skin_mae_mm:.2f} mm), edit "
                 f"{oc.seconds['edit']:.2f} s, post-processing {oc.seconds['post']:.2f} s, "
                 f"{oc.post.intersections} intersections", format_table(oc.before, oc.after),
                 f"; edit off by at most {abs(worst):.1f} mm")
 
-    one = _scan_job("edit", template, card, sex, not no_register, pose, fmt,
+    one = _scan_job("edit", template, cards, sex, not no_register, pose, fmt,
                     lambda pipe, scan, p, unpose: pipe.edit(scan, request, progress=p,
                                                             unpose=unpose), describe)
     return _batch_or_one("edit", skins, out, json_path, allow_poor, t0,
-                         lambda: _pipeline(card, device, method, collisions,
-                                           edit=EditConfig(hold=hold, local=local)), one)
+                         lambda: _pipelines(cards, device, method, collisions,
+                                            edit=EditConfig(hold=hold, local=local)), one)
 
 
 def _body_bytes(template, fmt: str, bones: bool) -> float:

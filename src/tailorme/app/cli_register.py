@@ -33,12 +33,13 @@ def _register(path: Path, vertices, faces, template, sex: str, progress=None):
     return register_scan((vertices, faces), template, sex, name=str(path), log=log)
 
 
-def load_input(path: Path, template, sex: str, register: bool = True) -> tuple:
+def load_input(path: Path, template, sex: str | None, register: bool = True) -> tuple:
     """(skin (23752, 3) m in the model frame, report dict) of the scan file ``path``.
 
     In template topology: :func:`~tailorme.core.meshio.load_scan`. Otherwise, with
-    ``register``, the registration's standing skin (one note line on stderr; the report holds
-    the registration's under ``registration``), else one error line."""
+    ``register`` and a ``sex`` (None: ``--sex auto``), the registration's standing skin (one
+    note line on stderr; the report holds the registration's under ``registration``), else
+    one error line."""
     from ..core.meshio import in_template_topology, load_scan, read_scan_file
     from ..core.template import N_SKIN
 
@@ -47,6 +48,11 @@ def load_input(path: Path, template, sex: str, register: bool = True) -> tuple:
         scan = load_scan(path, template)
         return scan.skin, scan.report
     what = f"{len(v)} points" if len(f) == 0 else f"{len(v)} vertices"
+    if register and sex is None:
+        raise InvalidInputError(
+            f"{path}: {what}, not in the template's topology ({N_SKIN} vertices): registering "
+            f"it fits a body of one sex, so give --sex female or male (--sex auto picks the "
+            f"model for skins in template topology)")
     if not register:
         raise InvalidInputError(
             f"{path}: {what}, not in the template's topology ({N_SKIN} vertices): drop "

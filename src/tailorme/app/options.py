@@ -16,6 +16,7 @@ import os
 import shutil
 import sys
 import tempfile
+from enum import Enum
 from pathlib import Path
 
 import typer
@@ -25,6 +26,24 @@ from ..errors import InvalidInputError
 
 SEX = typer.Option(Sex.FEMALE, "--sex", case_sensitive=False,
                    help="female or male (which shipped model)")
+
+
+class FitSex(str, Enum):
+    """``--sex`` of ``fit`` and ``edit``: a shipped model, or ``auto``: both, the one that
+    fits each scan better (:class:`tailorme.shape.pipeline.EitherSex`)."""
+
+    FEMALE = "female"
+    MALE = "male"
+    AUTO = "auto"
+
+    def sexes(self) -> tuple[Sex, ...]:
+        return (Sex.FEMALE, Sex.MALE) if self is FitSex.AUTO else (Sex(self.value),)
+
+
+FIT_SEX = typer.Option(FitSex.FEMALE, "--sex", case_sensitive=False,
+                       help="female or male (which shipped model), or auto: both, the one "
+                       "that fits each scan better (scans in template topology; costs a "
+                       "second fit)")
 REQUIRED_SEX = typer.Option(..., "--sex", case_sensitive=False, help="female or male")
 MODEL = typer.Option(None, "--model", help="checkpoint instead of the shipped model")
 DEVICE = typer.Option("cpu", "--device", help="cpu or cuda")

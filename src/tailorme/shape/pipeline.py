@@ -24,7 +24,7 @@ crossing or a wrap vertex outside the skin, does not pass.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterator
 
 import numpy as np
@@ -110,6 +110,7 @@ class Outcome:
     notes: tuple[str, ...] = ()        # bounds that ended a step (fit / edit), one line each
     pose: dict | None = None           # the pose difference removed (``unpose``), per joint
     fitted: Layers | None = None       # the decoded fit, in the scan's frame and pose
+    sex: dict | None = None            # :class:`EitherSex`: which model, and why
 
     @property
     def layers(self) -> Layers:
@@ -132,7 +133,25 @@ class Outcome:
             "seconds_by_step": {k: float(v) for k, v in self.seconds.items()},
             "post_seconds_by_step": {k: float(v) for k, v in self.post.seconds.items()},
             **({"pose": self.pose} if self.pose is not None else {}),
+            **({"sex": self.sex} if self.sex is not None else {}),
         }
+
+
+@dataclass(frozen=True, eq=False)
+class ScanFit:
+    """One scan's fit before the edit and post-processing (:meth:`Pipeline.fit_scan`):
+    ``result`` (:class:`~tailorme.shape.fit.FitResult`, in the standing pose where
+    ``unposed`` is set), ``unposed`` (:class:`~tailorme.register.unpose.Unposed` or None),
+    the pose step's ``pose_seconds`` and ``pose`` report (None: no pose step considered),
+    ``error_mm``: the kept fit's mean skin error outside E against the scan in its own pose,
+    and ``seconds``: the whole fit, the pose step included."""
+
+    result: object
+    unposed: object = None
+    pose_seconds: float = 0.0
+    pose: dict | None = None
+    error_mm: float = float("nan")
+    seconds: float = 0.0
 
 
 def _fit_notes(res, config: FitConfig, unposed=None) -> list[str]:
@@ -201,40 +220,49 @@ class Pipeline:
         _ = self.editor.stitcher
         return self
 
-    def _fit(self, skin: np.ndarray, say, unpose: bool | None = None):
-        """(fit result, the :class:`~tailorme.register.unpose.Unposed` map or None, seconds of
-        the pose step, pose report or None) of one scan.
+    def fit_scan(self, skin: np.ndarray, progress=None, unpose: bool | None = None,
+                 keep=None) -> ScanFit:
+        """The fit of one scan (23752, 3) m, before any edit or post-processing.
 
-        With ``unpose`` the scan is fitted both as it stands and in the standing pose, and the
-        fit with the lower mean skin error outside E (in the scan's pose, the fit's own L1
-        objective) is kept: the pose fit can mistake shape the model lacks (a severely obese
-        body, extreme local shape) for pose, and then the plain fit is the better one. The
-        fit as it stands is first made without the fast method's extension, which it takes
-        where it skips the pose step or where the standing fit is not far the better
-        (:data:`KEEP_EXTENSION_BELOW`; ``keep_extended`` in the report)."""
-        say("fit")
-        if not (self.unpose if unpose is None else unpose):
-            return self.fitter(skin), None, 0.0, None
+        With ``unpose`` (default: the pipeline's) the scan is fitted both as it stands and in
+        the standing pose, and the fit with the lower mean skin error outside E (in the
+        scan's pose, the fit's own L1 objective) is kept: the pose fit can mistake shape the
+        model lacks (a severely obese body, extreme local shape) for pose, and then the plain
+        fit is the better one. The fit as it stands is first made without the fast method's
+        extension, which it takes where it skips the pose step or where the standing fit is
+        not far the better (:data:`KEEP_EXTENSION_BELOW`; ``keep_extended`` in the report).
+        ``keep``: that first fit, when made already (``self.fitter(skin, extend=False)``)."""
+        say = progress or (lambda step: None)
+        t0 = time.perf_counter()
+        skin = np.asarray(skin)
+
         def outside_e(res):  # a fit of the scan as it stands: its error outside E, mm
             return fit_errors_mm(res.layers[0].skin, res.target[0], self.template)["outside_e"]
 
+        def done(res, err, u=None, pose_s=0.0, report=None):
+            return ScanFit(res, u, pose_s, report, err, time.perf_counter() - t0)
+
+        say("fit")
+        if not (self.unpose if unpose is None else unpose):
+            res = self.fitter(skin)
+            return done(res, outside_e(res))
         # the extension (Fitter) of the fit as it stands waits for the pose step's outcome
-        keep = self.fitter(skin, extend=False)
+        keep = self.fitter(skin, extend=False) if keep is None else keep
         kept = outside_e(keep)
         if kept <= self.unpose_above_mm:
             extended = self.fitter.extend(keep, skin)  # (``keep`` itself where none is due)
             if extended is not keep:
                 keep, kept = extended, outside_e(extended)
-            return keep, None, 0.0, {"chosen": "keep",
-                                     "fit_error_outside_e_mm": {"keep": kept},
-                                     "skipped": f"the fit as it stands is within "
-                                                f"{self.unpose_above_mm:g} mm outside E"}
+            return done(keep, kept, report={
+                "chosen": "keep", "fit_error_outside_e_mm": {"keep": kept},
+                "skipped": f"the fit as it stands is within {self.unpose_above_mm:g} mm "
+                           f"outside E"})
         from ..register.unpose import unpose_skin
 
         say("pose")
-        t0 = time.perf_counter()
+        t1 = time.perf_counter()
         u = unpose_skin(np.asarray(skin, dtype=np.float64), self.template, self.model.sex)
-        pose_s = time.perf_counter() - t0
+        pose_s = time.perf_counter() - t1
         say("fit")
         standing = self.fitter(u.skin)
         err = {"keep": kept,
@@ -248,8 +276,9 @@ class Pipeline:
         pick = "standing" if err["standing"] < err["keep"] else "keep"
         report = {**u.report, "chosen": pick, "fit_error_outside_e_mm": err,
                   "keep_extended": bool(extended)}
-        return (standing, u, pose_s, report) if pick == "standing" else (keep, None, pose_s,
-                                                                          report)
+        if pick == "standing":
+            return done(standing, err[pick], u, pose_s, report)
+        return done(keep, err[pick], None, pose_s, report)
 
     def _in_scan_pose(self, layers: Layers, res, u) -> Layers:
         """Layers in the fitter's frame (``res.target``) -> the frame (and, with ``u``, the
@@ -261,12 +290,14 @@ class Pipeline:
         wrap = u.to_posed(full)[self.template.cut_to_full]
         return Layers(wrap, u.to_posed(layers.skin + shift))
 
-    def fit(self, skin: np.ndarray, progress=None, unpose: bool | None = None) -> Outcome:
+    def fit(self, skin: np.ndarray, progress=None, unpose: bool | None = None,
+            fitted: ScanFit | None = None) -> Outcome:
         """Fit one scan (23752, 3) m; the output skin is the scan, post-processed.
-        ``unpose`` (default: the pipeline's) for this scan only."""
+        ``unpose`` (default: the pipeline's) for this scan only; ``fitted``: its
+        :meth:`fit_scan`, when made already."""
         say = progress or (lambda step: None)
-        t0 = time.perf_counter()
-        res, u, pose_s, pose = self._fit(np.asarray(skin), say, unpose)
+        f = fitted if fitted is not None else self.fit_scan(skin, say, unpose)
+        res, u, pose_s, pose = f.result, f.unposed, f.pose_seconds, f.pose
         t1 = time.perf_counter()
         decoded = self._in_scan_pose(res.layers[0], res, u)
         scan = res.target[0] if u is None else np.asarray(skin, dtype=np.float64)
@@ -279,18 +310,18 @@ class Pipeline:
         mae = float(1000.0 * np.abs(decoded.skin - scan).mean())
         return Outcome(post, res.code[0], before, measure(post.layers, self.template), mae,
                        seconds={**({"pose": pose_s} if pose_s else {}),
-                                "fit": t1 - t0 - pose_s, "post": t2 - t1},
+                                "fit": f.seconds - pose_s, "post": t2 - t1},
                        fit_errors_mm=errors, notes=tuple(_fit_notes(res, self.fit_config, u)),
                        pose=pose, fitted=decoded)
 
     def edit(self, skin: np.ndarray, request: EditRequest, progress=None,
-             unpose: bool | None = None) -> Outcome:
-        """Fit ``skin``, apply ``request`` by delta manipulation, post-process (``unpose``:
-        as in :meth:`fit`)."""
+             unpose: bool | None = None, fitted: ScanFit | None = None) -> Outcome:
+        """Fit ``skin``, apply ``request`` by delta manipulation, post-process (``unpose``,
+        ``fitted``: as in :meth:`fit`)."""
         say = progress or (lambda step: None)
         self.model.card.check_request(request)  # before the fit, not after it
-        t0 = time.perf_counter()
-        res, u, pose_s, pose = self._fit(np.asarray(skin), say, unpose)
+        f = fitted if fitted is not None else self.fit_scan(skin, say, unpose)
+        res, u, pose_s, pose = f.result, f.unposed, f.pose_seconds, f.pose
         t1 = time.perf_counter()
         say("edit")
         ed = self.editor(res.code[0], request, scan=res.target[0], stitch_head=False)
@@ -332,7 +363,8 @@ class Pipeline:
         mae = float(1000.0 * np.abs(decoded.skin - scan).mean())
         return Outcome(post, ed.code, before, measure(post.layers, self.template), mae,
                        ed.errors_mm, {**({"pose": pose_s} if pose_s else {}),
-                                      "fit": t1 - t0 - pose_s, "edit": t2 - t1, "post": t3 - t2},
+                                      "fit": f.seconds - pose_s, "edit": t2 - t1,
+                                      "post": t3 - t2},
                        errors, tuple(notes), pose, decoded)
 
     def _side(self, request: EditRequest) -> str:
@@ -367,3 +399,88 @@ class Pipeline:
     def sample(self, n: int, seed: int = 0, scale: float = 1.0) -> list[Outcome]:
         """:meth:`samples` as a list (holds every body: use :meth:`samples` for many)."""
         return list(self.samples(n, seed, scale))
+
+
+class EitherSex:
+    """Fit / edit a scan with whichever of two :class:`Pipeline` objects, one per shipped model
+    (``{"female": ..., "male": ...}``), fits it better (``--sex auto``; ours: the paper trains
+    and fits one model per sex and never says how the sex is known).
+
+    Both fit the scan as it stands (:meth:`Pipeline.fit_scan`'s first, unextended fit). If
+    the better of those is within its pipeline's ``unpose_above_mm`` outside E, that sex is
+    kept and only its fit goes on (as one pipeline would: no pose step); otherwise both
+    fits go on to the end, the pose step included, and the lower mean skin error outside E
+    wins. Measured on 28 bodies, 13 men and 15 women: 12 synthetic Anny bodies (arms from
+    hanging to overhead, one up and one down, elbows bent 90 degrees, Anny's heaviest), two
+    registered raw scans, two open-v1 and 12 real-v2 population skins: the right model every
+    time, 1.1-8.9 mm nearer than the other outside E (the wrong model's pose fit ended
+    6.8-15.6 mm from the skin, the right one's 0.1-3.1 mm). The price: a second fit as the
+    scan stands and, where the pose step is due, a second pose step and standing fit (a
+    posed scan's cold ``tailorme fit`` 2.6 -> 3.7-3.9 s; its Outcome's ``seconds["fit"]``
+    holds both models' fits). :attr:`Outcome.sex` holds the pick, both errors and the
+    rule."""
+
+    def __init__(self, pipelines: dict):
+        if sorted(pipelines) != ["female", "male"]:
+            raise ValueError("EitherSex takes one pipeline per sex: female and male")
+        self.pipelines = dict(pipelines)
+
+    @property
+    def template(self):
+        return self.pipelines["female"].template
+
+    def warm(self) -> "EitherSex":
+        for p in self.pipelines.values():
+            p.warm()
+        return self
+
+    def pick(self, skin: np.ndarray, progress=None, unpose: bool | None = None):
+        """(sex, its :class:`ScanFit`, the report ``{"chosen", "fit_error_outside_e_mm":
+        {sex: mm}, "rule"}``) of one scan (23752, 3) m."""
+        say = progress or (lambda step: None)
+        skin = np.asarray(skin)
+        pipes = self.pipelines
+        first = {k: p.unpose if unpose is None else unpose for k, p in pipes.items()}
+        keeps = {}
+        for k, p in pipes.items():
+            if first[k]:
+                say("fit")
+                keeps[k] = p.fitter(skin, extend=False)
+        kept = {k: fit_errors_mm(r.layers[0].skin, r.target[0], self.template)["outside_e"]
+                for k, r in keeps.items()}
+        near = [k for k, e in kept.items() if e <= pipes[k].unpose_above_mm]
+        if near and len(kept) == len(pipes):
+            best = min(near, key=kept.get)
+            fits = {best: pipes[best].fit_scan(skin, say, first[best], keep=keeps[best])}
+            rule = (f"the {best} model fits the scan as it stands within "
+                    f"{pipes[best].unpose_above_mm:g} mm outside E, better than the other")
+            errors = {**{k: round(e, 3) for k, e in kept.items()},
+                      best: round(fits[best].error_mm, 3)}
+        else:
+            fits = {k: p.fit_scan(skin, say, first[k], keep=keeps.get(k))
+                    for k, p in pipes.items()}
+            rule = "both models fitted to the end; the lower error outside E"
+            errors = {k: round(f.error_mm, 3) for k, f in fits.items()}
+        chosen = min(fits, key=lambda k: fits[k].error_mm)
+        return chosen, fits[chosen], {"chosen": chosen, "fit_error_outside_e_mm": errors,
+                                      "rule": rule}
+
+    def fit(self, skin: np.ndarray, progress=None, unpose: bool | None = None) -> Outcome:
+        """:meth:`Pipeline.fit` with the model :meth:`pick` chose (its report in ``sex``)."""
+        t0 = time.perf_counter()
+        sex, fitted, report = self.pick(skin, progress, unpose)
+        fitted = replace(fitted, seconds=time.perf_counter() - t0)  # both fits: the cost
+        oc = self.pipelines[sex].fit(skin, progress, fitted=fitted)
+        return replace(oc, sex=report)
+
+    def edit(self, skin: np.ndarray, request: EditRequest, progress=None,
+             unpose: bool | None = None) -> Outcome:
+        """:meth:`Pipeline.edit` with the model :meth:`pick` chose; ``request`` is checked
+        against both models' ranges before any fit."""
+        for p in self.pipelines.values():
+            p.model.card.check_request(request)
+        t0 = time.perf_counter()
+        sex, fitted, report = self.pick(skin, progress, unpose)
+        fitted = replace(fitted, seconds=time.perf_counter() - t0)
+        oc = self.pipelines[sex].edit(skin, request, progress, fitted=fitted)
+        return replace(oc, sex=report)
