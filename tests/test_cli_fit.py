@@ -193,6 +193,30 @@ def test_fit_a_folder_as_a_batch(tmp_path, scan_file, template):
             "fit.json", "fit_bones.ply", "fit_skin.ply", "fit_wrap.ply"]
 
 
+def test_fit_a_folder_of_women_and_men_with_sex_auto(tmp_path, template):
+    """``--sex auto`` on a folder: each scan gets its own model (one line each naming it),
+    the summary's rows hold the pick."""
+    from tailorme.shape.model import TailorMe
+
+    folder = tmp_path / "cohort"
+    folder.mkdir()
+    for sex in ("female", "male"):
+        m = TailorMe.load(sex, template)
+        write_mesh(folder / f"{sex}.ply", m.decode_layers(m.sample(1, seed=7))[0].skin,
+                   template.skin_faces)
+    res = run("fit", folder, "--sex", "auto", "-o", tmp_path / "o", "--pose", "keep")
+    assert res.returncode == 0, res.stderr
+    lines = dict(ln.split(": ", 1) for ln in res.stdout.splitlines()[:2])
+    assert lines["female.ply"].startswith("female model (") and \
+        lines["male.ply"].startswith("male model ("), lines
+    doc = json.loads((tmp_path / "o" / "summary.json").read_text())
+    for row in doc["files"]:
+        sex = row["input"].split("/")[-1][:-4]
+        assert row["sex"]["chosen"] == sex and row["passed"], row
+        own = json.loads((tmp_path / "o" / sex / "fit.json").read_text())
+        assert own["model"].split("/")[-1] == f"{sex}.safetensors"
+
+
 def test_measure_several_files_and_bad_batch_arguments(tmp_path, scan_file):
     res = run("measure", scan_file, scan_file.parent, "--json", tmp_path / "m.json")
     assert res.returncode == 0, res.stderr  # the same file twice runs once

@@ -42,7 +42,7 @@ Job = Callable[[Path, Path], tuple[dict, str, list]]
 
 #: What the summary keeps of each file's own JSON (the rest is in ``OUT/<stem>/<cmd>.json``).
 ROW_KEYS = ("skin_mae_mm", "fit_error_mm", "edit_errors_mm", "intersections",
-            "wrap_vertices_outside_skin", "measurements_after", "notes")
+            "wrap_vertices_outside_skin", "measurements_after", "notes", "sex")
 
 
 @dataclass(frozen=True)
