@@ -24,7 +24,8 @@ Cold columns (``tailorme fit`` run as a user runs it, a new process each time, w
   ``--pose keep`` (no pose step: what a scan that fits within 5 mm as it stands costs);
 * ``cold_fit_posed_s``: the same on a scan that takes the pose step (a synthetic Anny body
   with its arms raised 45 degrees, ``--posed-runs``; ``posed_scan_pose_step`` says whether
-  it did and the step's seconds in the process);
+  it did and the step's seconds in the process); ``cold_fit_posed_auto_s`` the same with
+  ``--sex auto`` (both shipped models, each through the pose step);
 * ``python_bytecode``: whether tailorme's modules were compiled (``PYTHONDONTWRITEBYTECODE``
   set and no ``.pyc``: every command compiles them, 0.25 s);
 * ``first_ever_fit_s``: one run with an empty ``$TAILORME_CACHE`` and ``$NUMBA_CACHE_DIR``
@@ -110,6 +111,10 @@ def cold_runs(a, skins, template) -> dict:
         doc = json.loads((tmp / "p.json").read_text())
         out["posed_scan_pose_step"] = {"taken": "pose" in doc,
                                        "pose_s": doc["seconds_by_step"].get("pose")}
+        if not a.model:  # the same with both shipped models (--sex auto: a second fit)
+            out["cold_fit_posed_auto_s"] = float(np.median([
+                fit([pscan, "-o", tmp / f"a{k}", "--sex", "auto"])
+                for k in range(a.posed_runs)]))
     if a.folder:
         folder = tmp / "folder"
         for k in range(a.folder):
