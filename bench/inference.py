@@ -25,7 +25,8 @@ Cold columns (``tailorme fit`` run as a user runs it, a new process each time, w
 * ``cold_fit_posed_s``: the same on a scan that takes the pose step (a synthetic Anny body
   with its arms raised 45 degrees, ``--posed-runs``; ``posed_scan_pose_step`` says whether
   it did and the step's seconds in the process); ``cold_fit_posed_auto_s`` the same with
-  ``--sex auto`` (both shipped models, each through the pose step);
+  ``--sex auto`` (what leaving ``--sex`` out does: both shipped models, each through the
+  pose step; every other column names ``--sex``);
 * ``python_bytecode``: whether tailorme's modules were compiled (``PYTHONDONTWRITEBYTECODE``
   set and no ``.pyc``: every command compiles them, 0.25 s);
 * ``first_ever_fit_s``: one run with an empty ``$TAILORME_CACHE`` and ``$NUMBA_CACHE_DIR``

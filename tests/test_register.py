@@ -458,12 +458,13 @@ def test_fit_of_a_registered_skin_with_the_arms_hanging_or_overhead(tmp_path, te
 
 
 def test_fit_with_sex_auto_takes_the_male_model_for_a_posed_man(tmp_path, template, raw_scan):
-    """``--sex auto``: a man with his arms raised 45 degrees (the pose step for both models)
-    gets the male model, 4.2 mm outside E against the female model's 6.5 (whose pose fit
-    ends 10.6 mm from the skin); a raw scan is refused, its registration needs one sex."""
+    """``--sex`` left out (auto): a man with his arms raised 45 degrees (the pose step for
+    both models) gets the male model, 4.2 mm outside E against the female model's 6.5 (whose
+    pose fit ends 10.6 mm from the skin); a woman's raw scan is registered once per sex and
+    gets the female model (the man's registered as a woman came out 12.2 mm from his scan)."""
     s = synthetic_scan(template, "male", 0, yaw_deg=0.0, arm_abduction_deg=45.0)
     scan = write_mesh(tmp_path / "man.ply", s.truth_posed, template.skin_faces)
-    res = run("fit", scan, "--sex", "auto", "-o", tmp_path / "o", "--json", tmp_path / "f.json")
+    res = run("fit", scan, "-o", tmp_path / "o", "--json", tmp_path / "f.json")
     assert res.returncode == 0, res.stderr
     doc = json.loads((tmp_path / "f.json").read_text())
     sex = doc["sex"]
@@ -473,6 +474,10 @@ def test_fit_with_sex_auto_takes_the_male_model_for_a_posed_man(tmp_path, templa
     assert err["male"] == round(doc["fit_error_mm"]["outside_e"], 3) < 5.0 < err["female"]
     assert "male model (" in res.stderr and doc["intersections"] == 0
     raw = write_mesh(tmp_path / "raw.ply", raw_scan.vertices, raw_scan.faces)
-    one_line_error(run("fit", raw, "--sex", "auto", "-o", tmp_path / "r"), "raw.ply",
-                   "--sex female or male")
-    assert not (tmp_path / "r").exists()
+    res = run("fit", raw, "--sex", "auto", "-o", tmp_path / "r", "--json", tmp_path / "r.json")
+    assert res.returncode == 0, res.stderr
+    assert "once for each sex" in res.stderr and "registered as male in" in res.stderr
+    doc = json.loads((tmp_path / "r.json").read_text())
+    assert doc["sex"]["chosen"] == "female" and doc["input"]["registered"], doc["sex"]
+    err = doc["sex"]["fit_error_outside_e_mm"]
+    assert err["female"] + 2.0 < err["male"] and doc["intersections"] == 0

@@ -58,11 +58,11 @@ STAGES = {"fit": "fitting", "edit": "editing", "post": "post-processing",
 def _load_scan(path: Path, template, sex: Sex | FitSex | None = None,
                register: bool = False) -> tuple:
     """(skin (23752, 3) m, report dict) of a scan: checked and aligned to the model frame;
-    with ``sex`` and ``register``, a scan not in template topology is registered first (not
-    with ``--sex auto``: the registration fits a posable body of one sex)."""
+    with ``sex`` and ``register``, a scan not in template topology is registered first;
+    ``--sex auto``: ``({sex: skin}, {sex: report})``, registered once per sex."""
     if sex is not None:
-        one = None if sex == FitSex.AUTO else Sex(sex.value).value
-        return cli_register.load_input(path, template, one, register)
+        which = tuple(s.value for s in sex.sexes()) if sex == FitSex.AUTO else sex.value
+        return cli_register.load_input(path, template, which, register)
     from ..core.meshio import load_scan
 
     scan = load_scan(path, template)
@@ -85,12 +85,18 @@ def _card(model: Optional[Path], sex: Sex):
     return card
 
 
-def _cards(model: Optional[Path], sex: FitSex) -> dict:
-    """``{sex: card}`` of the models ``fit`` / ``edit`` use: one, or both for ``auto``."""
+def _cards(model: Optional[Path], sex: FitSex | None) -> tuple[FitSex, dict]:
+    """(the ``--sex`` in force, ``{sex: card}`` of the models ``fit`` / ``edit`` use: one, or
+    both for ``auto``). No ``--sex``: ``auto``, or with ``--model`` that model's own sex."""
+    if sex is None and model is not None:
+        from ..shape.card import ModelCard
+
+        sex = FitSex(ModelCard.read(model).sex)
+    sex = FitSex.AUTO if sex is None else sex
     if sex == FitSex.AUTO and model is not None:
         raise InvalidInputError("--sex auto picks between the two shipped models: give "
                                 "--sex female or male with --model")
-    return {s.value: _card(model, s) for s in sex.sexes()}
+    return sex, {s.value: _card(model, s) for s in sex.sexes()}
 
 
 def _pipelines(cards: dict, device: str, method: str, collisions: str, edit=None):
@@ -325,8 +331,10 @@ def _scan_job(command: str, template, cards: dict, sex, register: bool, pose: st
     def one(get_pipe, path: Path, folder: Path, single: bool):
         scan, report = _load_scan(path, template, sex, register)
         pipe = get_pipe()
-        oc = _run_job(pipe, lambda p: run(pipe, scan, p, _unpose(pose, report)), path.name,
-                      not single)
+        both = sex == FitSex.AUTO  # a skin and a report per sex
+        unpose = _unpose(pose, report["female"] if both else report)
+        oc = _run_job(pipe, lambda p: run(pipe, scan, p, unpose), path.name, not single)
+        report = report[oc.sex["chosen"]] if both else report
         line, table, tail = describe(oc)
         if single:
             typer.echo(f"{command}: {line}", err=True)
@@ -341,7 +349,8 @@ def _scan_job(command: str, template, cards: dict, sex, register: bool, pose: st
 @app.command("fit")
 def fit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="SCAN"),
             out: Path = typer.Option(..., "-o", "--out", help="output folder"),
-            sex: FitSex = FIT_SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
+            sex: Optional[FitSex] = FIT_SEX, model: Optional[Path] = MODEL,
+            device: str = DEVICE,
             fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
             collisions: str = COLL, allow_poor: bool = ALLOW_POOR,
             no_register: bool = NO_REGISTER, pose: str = POSE):
@@ -352,7 +361,7 @@ def fit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="SC
     t0 = time.perf_counter()
     _check_common(out, fmt, json_path, method, collisions, device)
     check_choice(pose, POSES, "--pose")
-    cards, template = _cards(model, sex), load_template()
+    (sex, cards), template = _cards(model, sex), load_template()
 
     def describe(oc):
         return (f"{_sex_said(oc)}skin MAE {oc.skin_mae_mm:.2f} mm ({oc.fit_errors_mm['outside_e']:.2f} mm "
@@ -401,7 +410,8 @@ def edit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="S
                                       "are held: auto, all or none"),
              local: bool = typer.Option(True, "--local/--global", help="confine arm and girth "
                                         "edits to their body region"),
-             sex: FitSex = FIT_SEX, model: Optional[Path] = MODEL, device: str = DEVICE,
+             sex: Optional[FitSex] = FIT_SEX, model: Optional[Path] = MODEL,
+            device: str = DEVICE,
              fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
              collisions: str = COLL, allow_poor: bool = ALLOW_POOR,
              no_register: bool = NO_REGISTER, pose: str = POSE):
@@ -422,7 +432,7 @@ def edit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="S
     if not (request.changes or request.targets or request.latents):
         raise InvalidInputError("nothing to edit: give a measurement change, --target or "
                                 "--latent")
-    cards, template = _cards(model, sex), load_template()
+    (sex, cards), template = _cards(model, sex), load_template()
     for card in cards.values():
         card.check_request(request)
 

@@ -33,43 +33,53 @@ def _register(path: Path, vertices, faces, template, sex: str, progress=None):
     return register_scan((vertices, faces), template, sex, name=str(path), log=log)
 
 
-def load_input(path: Path, template, sex: str | None, register: bool = True) -> tuple:
+def load_input(path: Path, template, sex: str | tuple[str, ...],
+               register: bool = True) -> tuple:
     """(skin (23752, 3) m in the model frame, report dict) of the scan file ``path``.
 
     In template topology: :func:`~tailorme.core.meshio.load_scan`. Otherwise, with
-    ``register`` and a ``sex`` (None: ``--sex auto``), the registration's standing skin (one
-    note line on stderr; the report holds the registration's under ``registration``), else
-    one error line."""
+    ``register``, the registration's standing skin (one note line on stderr; the report holds
+    the registration's under ``registration``), else one error line. ``sex``: the posable
+    body's; a tuple of sexes (``--sex auto``) gives ``({sex: skin}, {sex: report})``, one
+    registration per sex where the scan needs one (its correspondence depends on the sex: a
+    man registered with the female body came out 22.7 mm off the truth per vertex, 2.8 with
+    the male, at the same 0.4 mm residual), the same skin for all where it does not."""
     from ..core.meshio import in_template_topology, load_scan, read_scan_file
     from ..core.template import N_SKIN
 
+    sexes = (sex,) if isinstance(sex, str) else tuple(sex)
     path, v, f = read_scan_file(path)
     if in_template_topology(v, f, template):
         scan = load_scan(path, template)
-        return scan.skin, scan.report
+        if isinstance(sex, str):
+            return scan.skin, scan.report
+        return {k: scan.skin for k in sexes}, {k: scan.report for k in sexes}
     what = f"{len(v)} points" if len(f) == 0 else f"{len(v)} vertices"
-    if register and sex is None:
-        raise InvalidInputError(
-            f"{path}: {what}, not in the template's topology ({N_SKIN} vertices): registering "
-            f"it fits a body of one sex, so give --sex female or male (--sex auto picks the "
-            f"model for skins in template topology)")
     if not register:
         raise InvalidInputError(
             f"{path}: {what}, not in the template's topology ({N_SKIN} vertices): drop "
             f"--no-register to register it first, or run 'tailorme register'")
+    each = f" once for each sex, {' and '.join(sexes)} (--sex names one;" if len(sexes) > 1 \
+        else " ("
     typer.echo(f"note: {path.name} has {what}, not the template's topology: registering it "
-               f"to the template first (--no-register refuses instead)", err=True)
-    with Progress() as prog:
-        prog.stage(f"registering {path.name}")
-        reg = _register(path, v, f, template, sex, prog)
-    res = reg.report["residuals"]
-    typer.echo(f"registered in {reg.report['seconds']['total']:.1f} s: residuals "
-               f"{res['template_to_scan_outside_e']['mean_mm']:.2f} mm template -> scan, "
-               f"{res['scan_to_template_outside_e']['mean_mm']:.2f} mm scan -> template "
-               f"(mean outside E)", err=True)
-    report = {"path": path.name, "registered": True, "transform": reg.report["transform"],
-              "registration": reg.report}
-    return reg.skin, report
+               f"to the template first{each} --no-register refuses instead)", err=True)
+    skins, reports = {}, {}
+    for k in sexes:
+        with Progress() as prog:
+            prog.stage(f"registering {path.name}")
+            reg = _register(path, v, f, template, k, prog)
+        res = reg.report["residuals"]
+        typer.echo(f"registered{' as ' + k if len(sexes) > 1 else ''} in "
+                   f"{reg.report['seconds']['total']:.1f} s: residuals "
+                   f"{res['template_to_scan_outside_e']['mean_mm']:.2f} mm template -> scan, "
+                   f"{res['scan_to_template_outside_e']['mean_mm']:.2f} mm scan -> template "
+                   f"(mean outside E)", err=True)
+        skins[k], reports[k] = reg.skin, {"path": path.name, "registered": True,
+                                          "transform": reg.report["transform"],
+                                          "registration": reg.report}
+    if isinstance(sex, str):
+        return skins[sex], reports[sex]
+    return skins, reports
 
 
 def register_cmd(scan: Path = typer.Argument(..., help="body scan: any OBJ/PLY/STL/OFF mesh "

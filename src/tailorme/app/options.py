@@ -40,10 +40,10 @@ class FitSex(str, Enum):
         return (Sex.FEMALE, Sex.MALE) if self is FitSex.AUTO else (Sex(self.value),)
 
 
-FIT_SEX = typer.Option(FitSex.FEMALE, "--sex", case_sensitive=False,
-                       help="female or male (which shipped model), or auto: both, the one "
-                       "that fits each scan better (scans in template topology; costs a "
-                       "second fit)")
+FIT_SEX = typer.Option(None, "--sex", case_sensitive=False, show_default=False,
+                       help="female or male: which shipped model; auto (the default, or "
+                       "--model's own sex): both, the one that fits each scan better (a "
+                       "second fit, and a raw scan is registered for each sex)")
 REQUIRED_SEX = typer.Option(..., "--sex", case_sensitive=False, help="female or male")
 MODEL = typer.Option(None, "--model", help="checkpoint instead of the shipped model")
 DEVICE = typer.Option("cpu", "--device", help="cpu or cuda")

@@ -403,8 +403,8 @@ class Pipeline:
 
 class EitherSex:
     """Fit / edit a scan with whichever of two :class:`Pipeline` objects, one per shipped model
-    (``{"female": ..., "male": ...}``), fits it better (``--sex auto``; ours: the paper trains
-    and fits one model per sex and never says how the sex is known).
+    (``{"female": ..., "male": ...}``), fits it better (``--sex auto``, the CLI's default;
+    ours: the paper trains and fits one model per sex and never says how the sex is known).
 
     Both fit the scan as it stands (:meth:`Pipeline.fit_scan`'s first, unextended fit). If
     the better of those is within its pipeline's ``unpose_above_mm`` outside E, that sex is
@@ -434,30 +434,40 @@ class EitherSex:
             p.warm()
         return self
 
-    def pick(self, skin: np.ndarray, progress=None, unpose: bool | None = None):
+    def _skins(self, skin) -> dict:
+        """``{sex: (23752, 3)}``: a registration per sex (a dict), or one skin for both."""
+        if isinstance(skin, dict):
+            if sorted(skin) != sorted(self.pipelines):
+                raise ValueError("EitherSex takes one skin, or one per sex: female and male")
+            return {k: np.asarray(v) for k, v in skin.items()}
+        return {k: np.asarray(skin) for k in self.pipelines}
+
+    def pick(self, skin, progress=None, unpose: bool | None = None):
         """(sex, its :class:`ScanFit`, the report ``{"chosen", "fit_error_outside_e_mm":
-        {sex: mm}, "rule"}``) of one scan (23752, 3) m."""
+        {sex: mm}, "rule"}``) of one scan: a skin (23752, 3) m, or ``{sex: skin}`` (a raw
+        scan registered once per sex, each fitted with its own model)."""
         say = progress or (lambda step: None)
-        skin = np.asarray(skin)
+        skins = self._skins(skin)
         pipes = self.pipelines
         first = {k: p.unpose if unpose is None else unpose for k, p in pipes.items()}
         keeps = {}
         for k, p in pipes.items():
             if first[k]:
                 say("fit")
-                keeps[k] = p.fitter(skin, extend=False)
+                keeps[k] = p.fitter(skins[k], extend=False)
         kept = {k: fit_errors_mm(r.layers[0].skin, r.target[0], self.template)["outside_e"]
                 for k, r in keeps.items()}
         near = [k for k, e in kept.items() if e <= pipes[k].unpose_above_mm]
         if near and len(kept) == len(pipes):
             best = min(near, key=kept.get)
-            fits = {best: pipes[best].fit_scan(skin, say, first[best], keep=keeps[best])}
+            fits = {best: pipes[best].fit_scan(skins[best], say, first[best],
+                                               keep=keeps[best])}
             rule = (f"the {best} model fits the scan as it stands within "
                     f"{pipes[best].unpose_above_mm:g} mm outside E, better than the other")
             errors = {**{k: round(e, 3) for k, e in kept.items()},
                       best: round(fits[best].error_mm, 3)}
         else:
-            fits = {k: p.fit_scan(skin, say, first[k], keep=keeps.get(k))
+            fits = {k: p.fit_scan(skins[k], say, first[k], keep=keeps.get(k))
                     for k, p in pipes.items()}
             rule = "both models fitted to the end; the lower error outside E"
             errors = {k: round(f.error_mm, 3) for k, f in fits.items()}
@@ -465,15 +475,16 @@ class EitherSex:
         return chosen, fits[chosen], {"chosen": chosen, "fit_error_outside_e_mm": errors,
                                       "rule": rule}
 
-    def fit(self, skin: np.ndarray, progress=None, unpose: bool | None = None) -> Outcome:
-        """:meth:`Pipeline.fit` with the model :meth:`pick` chose (its report in ``sex``)."""
+    def fit(self, skin, progress=None, unpose: bool | None = None) -> Outcome:
+        """:meth:`Pipeline.fit` with the model :meth:`pick` chose (its report in ``sex``);
+        ``skin`` as :meth:`pick` takes it."""
         t0 = time.perf_counter()
         sex, fitted, report = self.pick(skin, progress, unpose)
         fitted = replace(fitted, seconds=time.perf_counter() - t0)  # both fits: the cost
-        oc = self.pipelines[sex].fit(skin, progress, fitted=fitted)
+        oc = self.pipelines[sex].fit(self._skins(skin)[sex], progress, fitted=fitted)
         return replace(oc, sex=report)
 
-    def edit(self, skin: np.ndarray, request: EditRequest, progress=None,
+    def edit(self, skin, request: EditRequest, progress=None,
              unpose: bool | None = None) -> Outcome:
         """:meth:`Pipeline.edit` with the model :meth:`pick` chose; ``request`` is checked
         against both models' ranges before any fit."""
@@ -482,5 +493,6 @@ class EitherSex:
         t0 = time.perf_counter()
         sex, fitted, report = self.pick(skin, progress, unpose)
         fitted = replace(fitted, seconds=time.perf_counter() - t0)
-        oc = self.pipelines[sex].edit(skin, request, progress, fitted=fitted)
+        oc = self.pipelines[sex].edit(self._skins(skin)[sex], request, progress,
+                                      fitted=fitted)
         return replace(oc, sex=report)
