@@ -410,13 +410,14 @@ class EitherSex:
     the better of those is within its pipeline's ``unpose_above_mm`` outside E, that sex is
     kept and only its fit goes on (as one pipeline would: no pose step); otherwise both
     fits go on to the end, the pose step included, and the lower mean skin error outside E
-    wins. Measured on 28 bodies, 13 men and 15 women: 12 synthetic Anny bodies (arms from
-    hanging to overhead, one up and one down, elbows bent 90 degrees, Anny's heaviest), two
-    registered raw scans, two open-v1 and 12 real-v2 population skins: the right model every
+    wins. Measured on 34 bodies, 16 men and 18 women: 15 synthetic Anny bodies in template
+    topology (arms from hanging to overhead, one up and one down, elbows bent 60-90
+    degrees, Anny's heaviest), two registered raw scans, 3 open-v1 and 12 real-v2
+    population skins, and two raw scans registered once per sex: the right model every
     time, 1.1-8.9 mm nearer than the other outside E (the wrong model's pose fit ended
     6.8-15.6 mm from the skin, the right one's 0.1-3.1 mm). The price: a second fit as the
     scan stands and, where the pose step is due, a second pose step and standing fit (a
-    posed scan's cold ``tailorme fit`` 2.6 -> 3.7-3.9 s; its Outcome's ``seconds["fit"]``
+    posed scan's cold ``tailorme fit`` 2.6 -> 4.0 s on 2 cores; its Outcome's ``seconds["fit"]``
     holds both models' fits). :attr:`Outcome.sex` holds the pick, both errors and the
     rule."""
 
