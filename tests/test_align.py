@@ -106,6 +106,27 @@ def test_order_check_counts_broken_edges_whatever_the_pose_and_units(template):
     assert "1.9 %" in msg or "2.0 %" in msg, msg
 
 
+def test_a_stray_vertex_is_named_and_one_thrown_far_away_refused(template):
+    """A vertex all of whose edges are broken stays out of the height and the up axis: 15 cm
+    off, a warning names it; 50 m off (read as a 51 m tall body, in inches, before), the file
+    is refused as damaged."""
+    from tailorme.core.align import stray_vertices
+
+    m = template.mean_skin
+    near, far = m.copy(), m.copy()
+    near[1000] += [0.15, 0.0, 0.0]
+    far[1000] += [50.0, 0.0, 0.0]
+    assert stray_vertices(m, template).size == 0
+    assert stray_vertices(near, template).tolist() == [1000]
+    _, rep = align_skin(near, template)
+    assert rep["warnings"] == ["1 vertex lies away from all its neighbours (edges over 10 "
+                               "times their length, e.g. vertex 1000); check the registration "
+                               "there"], rep["warnings"]
+    assert abs(rep["height_m"] - 1.6476) < 1e-3
+    refused(far, template, "1 vertex lies away", "damaged file")
+    refused(far * 1000, template, "damaged file")  # before the units
+
+
 @pytest.mark.parametrize("flip, words", [
     ([-1, 1, 1], ("mirrored", "negate the x")),
     ([1, 1, -1], ("mirrored", "negate the x")),

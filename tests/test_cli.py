@@ -234,3 +234,21 @@ def test_evaluate_bad_checkpoint_is_one_line_exit_2(tmp_path):
     bad = tmp_path / "model.safetensors"
     bad.write_bytes(b"not a checkpoint")
     one_line_error(run("evaluate", bad, "--population", tmp_path), "model.safetensors")
+
+
+def test_an_edit_request_needs_one_model_that_takes_it():
+    """``--sex auto`` checks an edit before the fit against both models: a waist target only
+    the female population reaches passes (the pick checks it again), one neither does not."""
+    from tailorme.app.cli import check_request
+    from tailorme.errors import InvalidInputError
+    from tailorme.shape.card import ModelCard
+    from tailorme.shape.edit import EditRequest
+
+    female, male = ModelCard.read("female"), ModelCard.read("male")
+    slim = EditRequest(targets={"waist": 0.35})
+    with pytest.raises(InvalidInputError, match="male model's population"):
+        male.check_request(slim)
+    check_request([female, male], slim)
+    check_request([male, female], slim)
+    with pytest.raises(InvalidInputError, match="waist target 0.1 m"):
+        check_request([female, male], EditRequest(targets={"waist": 0.1}))

@@ -2,6 +2,7 @@
 of the installed entry point); usage errors and the other commands: test_cli.py."""
 
 import json
+from pathlib import Path
 import signal
 import subprocess
 import time
@@ -215,6 +216,26 @@ def test_fit_a_folder_of_women_and_men_with_sex_auto(tmp_path, template):
         assert row["sex"]["chosen"] == sex and row["passed"], row
         own = json.loads((tmp_path / "o" / sex / "fit.json").read_text())
         assert own["model"].split("/")[-1] == f"{sex}.safetensors"
+    # edit: the same pick; the other model's fit is its own step of the seconds
+    man = folder / "male.ply"
+    res = run("edit", man, "--waist", "-0.03", "-o", tmp_path / "e", "--json",
+              tmp_path / "e.json", "--pose", "keep")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "e.json").read_text())
+    steps = doc["seconds_by_step"]
+    assert doc["sex"]["chosen"] == "male" and set(steps) == {"fit", "edit", "post", "other_sex"}
+    assert steps["other_sex"] > 0 and abs(sum(steps.values()) - doc["seconds"]) < 1e-9
+    assert abs(doc["edit_errors_mm"]["waist"]) < 2.0
+    # --model without --sex: that checkpoint's own sex, one model, named in the JSON
+    import tailorme
+
+    weights = Path(tailorme.__file__).parent / "weights" / "male.safetensors"
+    res = run("fit", man, "--model", weights, "-o", tmp_path / "m", "--json", tmp_path / "m.json",
+              "--pose", "keep")
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((tmp_path / "m.json").read_text())
+    assert doc["sex"] == {"chosen": "male", "rule": "named (--sex or --model)"}, doc["sex"]
+    assert "other_sex" not in doc["seconds_by_step"] and "model (" not in res.stderr
 
 
 def test_measure_several_files_and_bad_batch_arguments(tmp_path, scan_file):

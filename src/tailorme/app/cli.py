@@ -129,6 +129,19 @@ def _pipeline(card, device: str, method: str, collisions: str, bones: bool = Tru
                     edit)
 
 
+def check_request(cards, request) -> None:
+    """Refuse ``request`` before any fit unless one of the models (``cards``) takes it: with
+    two (``--sex auto``) the one picked checks it again after the fit."""
+    errors = []
+    for card in cards:
+        try:
+            return card.check_request(request)
+        except InvalidInputError as exc:
+            errors.append(exc)
+    if errors:
+        raise errors[0]
+
+
 def _sex_said(oc) -> str:
     """``"male model (4.2 against 6.5 mm); "`` where ``--sex auto`` picked, else ``""``."""
     if not oc.sex:
@@ -342,6 +355,7 @@ def _scan_job(command: str, template, cards: dict, sex, register: bool, pose: st
         card = cards[oc.sex["chosen"]] if oc.sex else next(iter(cards.values()))
         doc = {**oc.summary(), "input": report, "model": str(card.path),
                "files": [str(f) for f in files]}
+        doc.setdefault("sex", {"chosen": str(card.sex), "rule": "named (--sex or --model)"})
         return doc, table if single else f"{path.name}: {line}{tail}", oc.quality["problems"]
     return one
 
@@ -364,9 +378,10 @@ def fit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="SC
     (sex, cards), template = _cards(model, sex), load_template()
 
     def describe(oc):
-        return (f"{_sex_said(oc)}skin MAE {oc.skin_mae_mm:.2f} mm ({oc.fit_errors_mm['outside_e']:.2f} mm "
-                f"outside E) in {oc.seconds['fit']:.2f} s; post-processing "
-                f"{oc.seconds['post']:.2f} s; {oc.post.intersections} intersections",
+        return (f"{_sex_said(oc)}skin MAE {oc.skin_mae_mm:.2f} mm "
+                f"({oc.fit_errors_mm['outside_e']:.2f} mm outside E) in "
+                f"{oc.seconds['fit']:.2f} s; post-processing {oc.seconds['post']:.2f} s; "
+                f"{oc.post.intersections} intersections",
                 format_table(oc.after), "")
 
     one = _scan_job("fit", template, cards, sex, not no_register, pose, fmt,
@@ -411,7 +426,7 @@ def edit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="S
              local: bool = typer.Option(True, "--local/--global", help="confine arm and girth "
                                         "edits to their body region"),
              sex: Optional[FitSex] = FIT_SEX, model: Optional[Path] = MODEL,
-            device: str = DEVICE,
+             device: str = DEVICE,
              fmt: str = FORMAT, json_path: Optional[Path] = JSON, method: str = METHOD,
              collisions: str = COLL, allow_poor: bool = ALLOW_POOR,
              no_register: bool = NO_REGISTER, pose: str = POSE):
@@ -433,13 +448,13 @@ def edit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="S
         raise InvalidInputError("nothing to edit: give a measurement change, --target or "
                                 "--latent")
     (sex, cards), template = _cards(model, sex), load_template()
-    for card in cards.values():
-        card.check_request(request)
+    check_request(cards.values(), request)
 
     def describe(oc):
         worst = max(oc.edit_errors_mm.values(), key=abs, default=0.0)
-        return (f"{_sex_said(oc)}fit {oc.seconds['fit']:.2f} s (skin MAE {oc.skin_mae_mm:.2f} mm), edit "
-                f"{oc.seconds['edit']:.2f} s, post-processing {oc.seconds['post']:.2f} s, "
+        return (f"{_sex_said(oc)}fit {oc.seconds['fit']:.2f} s (skin MAE "
+                f"{oc.skin_mae_mm:.2f} mm), edit {oc.seconds['edit']:.2f} s, post-processing "
+                f"{oc.seconds['post']:.2f} s, "
                 f"{oc.post.intersections} intersections", format_table(oc.before, oc.after),
                 f"; edit off by at most {abs(worst):.1f} mm")
 

@@ -23,12 +23,13 @@ from .options import JSON, REQUIRED_SEX, Progress, check_output_file
 OUT_SUFFIXES = (".obj", ".ply", ".off")
 
 
-def _register(path: Path, vertices, faces, template, sex: str, progress=None):
+def _register(path: Path, vertices, faces, template, sex: str, progress=None,
+              shown: str | None = None):
     from ..register.registration import register_scan
 
     def log(msg: str) -> None:
         if progress is not None:
-            progress.stage(f"registering {path.name}: {msg}")
+            progress.stage(f"registering {shown or path.name}: {msg}")
 
     return register_scan((vertices, faces), template, sex, name=str(path), log=log)
 
@@ -66,8 +67,9 @@ def load_input(path: Path, template, sex: str | tuple[str, ...],
     skins, reports = {}, {}
     for k in sexes:
         with Progress() as prog:
-            prog.stage(f"registering {path.name}")
-            reg = _register(path, v, f, template, k, prog)
+            name = f"{path.name} as {k}" if len(sexes) > 1 else path.name
+            prog.stage(f"registering {name}")
+            reg = _register(path, v, f, template, k, prog, name)
         res = reg.report["residuals"]
         typer.echo(f"registered{' as ' + k if len(sexes) > 1 else ''} in "
                    f"{reg.report['seconds']['total']:.1f} s: residuals "

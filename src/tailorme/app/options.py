@@ -41,9 +41,9 @@ class FitSex(str, Enum):
 
 
 FIT_SEX = typer.Option(None, "--sex", case_sensitive=False, show_default=False,
-                       help="female or male: which shipped model; auto (the default, or "
-                       "--model's own sex): both, the one that fits each scan better (a "
-                       "second fit, and a raw scan is registered for each sex)")
+                       help="female or male: which shipped model; auto: both, the one that "
+                       "fits each scan better (a second fit; a raw scan is registered for "
+                       "each sex). Default: auto, or with --model that checkpoint's own sex")
 REQUIRED_SEX = typer.Option(..., "--sex", case_sensitive=False, help="female or male")
 MODEL = typer.Option(None, "--model", help="checkpoint instead of the shipped model")
 DEVICE = typer.Option("cpu", "--device", help="cpu or cuda")

@@ -14,6 +14,8 @@ correspondence tell at once whether the file can be fitted at all, before any mo
    of 200 population skins, of synthetic bodies with the arms from hanging to overhead and
    of two registered raw scans (one at Anny's heaviest) was 2.8-8.9 times its length, none
    over 10; a random order breaks 98.6 % of the edges, 1 % of the vertices swapped 1.9 %.
+   A vertex all of whose edges are broken (:data:`STRAY_REACH`) is kept out of the height
+   and the up axis, named in a warning, and refused where it lies far from the body.
    The best similarity transform's residual over the whole skin is no such measure: it grows
    with the arm pose (0.05 at the template's, 0.31-0.36 with the arms hanging, 0.51
    overhead, against 0.45 with 10 % of the vertices swapped).
@@ -55,6 +57,10 @@ from .template import N_SKIN, Template
 ORDER_EDGE_FACTOR = 10.0
 #: Largest accepted share of broken edges (0.5 %: about 60 vertices out of place).
 ORDER_BROKEN_EDGES = 0.005
+#: A vertex all of whose edges are broken is left out of the height and the up axis (a
+#: warning names it); one farther from the body's centre than this many times the body's
+#: own reach refuses the file (one vertex 50 m away read as a body 51 m tall, in inches).
+STRAY_REACH = 1.5
 #: The similarity fit that finds the body's up axis and mirroring runs on the skin outside E
 #: and off the arms (:func:`_trunk`): arms are the mean skin's vertices farther than this
 #: share of its height from the midline (0.17 m) and above this share of it (0.7 m). On the
@@ -62,6 +68,7 @@ ORDER_BROKEN_EDGES = 0.005
 #: 1.8 degrees tilted with the arms hanging, 5.1 overhead, 9.9 with one arm each way; on the
 #: trunk and legs 1.5-1.6 degrees every time.
 ARM_HALF_WIDTH = 0.103
+#: ... and above this share of its height over its floor (0.7 m, the crotch).
 CROTCH = 0.39
 #: Plausible adult stature in metres (issue-level bound for the model's population).
 STATURE_RANGE_M = (1.2, 2.3)
@@ -163,17 +170,38 @@ def _trunk(template: Template) -> np.ndarray:
     return template.derived(("align", "trunk"), build)
 
 
+def _stretch(x: np.ndarray, template: Template) -> np.ndarray:
+    """(E,) length of each template edge on ``x`` (23752, 3) over its mean-skin length, both
+    scaled to the body's size (the median distance from the per-axis median, so that a few
+    vertices thrown far away do not shrink every other edge)."""
+    e, length = _edges(template)
+    m = template.mean_skin
+    size = float(np.median(np.linalg.norm(x - np.median(x, axis=0), axis=1))) / float(
+        np.median(np.linalg.norm(m - np.median(m, axis=0), axis=1)))
+    return np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1) / (max(size, 1e-300) * length)
+
+
 def broken_edges(x: np.ndarray, template: Template) -> float:
     """Share of the template's edges that ``x`` (23752, 3) stretches over
-    :data:`ORDER_EDGE_FACTOR` times their mean-skin length, both scaled to the body's size
-    (RMS distance from the centroid): near 0 for a body in the template's vertex order in
-    any pose and units, near 1 for another order."""
-    e, length = _edges(template)
-    xc = x - _centroid(x)
-    mc = template.mean_skin - _centroid(template.mean_skin)
-    size = math.sqrt(float((xc * xc).sum()) / float((mc * mc).sum()))
-    stretch = np.linalg.norm(xc[e[:, 0]] - xc[e[:, 1]], axis=1) / (size * length)
-    return float(np.mean(stretch > ORDER_EDGE_FACTOR))
+    :data:`ORDER_EDGE_FACTOR` times their mean-skin length, both scaled to the body's size:
+    near 0 for a body in the template's vertex order in any pose and units, near 1 for
+    another order."""
+    return float(np.mean(_stretch(x, template) > ORDER_EDGE_FACTOR))
+
+
+def _strays(k: int) -> str:
+    return ("1 vertex lies away from all its neighbours" if k == 1 else
+            f"{k} vertices lie away from all their neighbours")
+
+
+def stray_vertices(x: np.ndarray, template: Template) -> np.ndarray:
+    """Indices of the vertices of ``x`` (23752, 3) all of whose edges are broken
+    (:func:`broken_edges`): points a damaged registration threw away from their neighbours."""
+    e, _ = _edges(template)
+    broken = _stretch(x, template) > ORDER_EDGE_FACTOR
+    n = len(x)
+    return np.flatnonzero(np.bincount(e[broken].ravel(), minlength=n)
+                          == np.bincount(e.ravel(), minlength=n))
 
 
 def _orientation_problem(rotation: np.ndarray, mirrored: bool) -> str | None:
@@ -238,13 +266,27 @@ def align_skin(skin: np.ndarray, template: Template, *, name: str = "skin",
             f"of the template's edges are stretched over {ORDER_EDGE_FACTOR:g} times their "
             f"length, a registered body in any pose has none): the skin must be registered to "
             f"the template first ({N_SKIN} vertices in the template's order)")
+    stray = stray_vertices(xc, template)
+    body = np.setdiff1d(np.arange(N_SKIN), stray)
+    if len(stray):  # out of the height, the up axis and the checks; refused when far away
+        core = xc[body] - _centroid(xc[body])
+        reach = float(np.linalg.norm(core, axis=1).max())
+        away = float(np.linalg.norm(xc[stray] - _centroid(xc[body]), axis=1).max())
+        if not reach > 1e-12:
+            raise InvalidInputError(f"{name}: all vertices but {len(stray)} coincide (not a "
+                                    f"body)")
+        if away > STRAY_REACH * reach:
+            raise InvalidInputError(
+                f"{name}: {_strays(len(stray))}, one "
+                f"{away / reach:.3g} times as far from the body's centre as the body reaches: "
+                f"a damaged file (mend or drop those vertices)")
     mc = mean - mean.mean(axis=0)
-    trunk = _trunk(template)
+    trunk = np.setdiff1d(_trunk(template), stray)
     xt, mt = xc[trunk], mean[trunk]
     (res_p, rot_p), (res_m, rot_m) = _kabsch(xt - xt.mean(axis=0), mt - mt.mean(axis=0))
     mirrored = res_m < res_p
     residual, rotation = (res_m, rot_m) if mirrored else (res_p, rot_p)
-    height = float(np.ptp(xc @ rotation[1])) * extent
+    height = float(np.ptp(xc[body] @ rotation[1])) * extent
     problem = units_problem(height, *STATURE_RANGE_M)
     if problem is None:
         problem = _orientation_problem(rotation, mirrored)
@@ -268,6 +310,10 @@ def align_skin(skin: np.ndarray, template: Template, *, name: str = "skin",
     if residual > WARN_RESIDUAL:
         warnings.append(f"body is far from the template's shape (relative Procrustes residual "
                         f"{residual:.2f} on the trunk and legs); check its registration")
+    if len(stray):
+        warnings.append(f"{_strays(len(stray))} (edges over "
+                        f"{ORDER_EDGE_FACTOR:g} times their length, e.g. vertex {stray[0]}); "
+                        f"check the registration there")
     transform = np.eye(4)
     transform[:3, :3], transform[:3, 3] = r, t
     report = {

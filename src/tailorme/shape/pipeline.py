@@ -30,6 +30,7 @@ from typing import Iterator
 import numpy as np
 
 from .edit import EditConfig, Editor, EditRequest, body_regions
+from ..errors import InvalidInputError
 from .fit import FitConfig, Fitter
 from ..core.layers import Layers
 from ..core.measure import measure, measure_wrap
@@ -180,7 +181,7 @@ class Pipeline:
 
     ``unpose`` (ours; paper section 3.1 trains on one standing pose): fit and edit a scan in
     the model's standing pose and put the result back into the scan's own, where that fits
-    better than the scan as it stands (both are fitted, see :meth:`_fit`). The posable body's
+    better than the scan as it stands (both are fitted, see :meth:`fit_scan`). The posable body's
     pose is fitted to the skin through the template-to-Anny correspondence
     (:func:`tailorme.register.unpose.unpose_skin`), the skin carried to the standing pose by
     inverse skinning, fitted (and edited) there, and the decoded skin, the wrap and the edit
@@ -417,9 +418,10 @@ class EitherSex:
     time, 1.1-8.9 mm nearer than the other outside E (the wrong model's pose fit ended
     6.8-15.6 mm from the skin, the right one's 0.1-3.1 mm). The price: a second fit as the
     scan stands and, where the pose step is due, a second pose step and standing fit (a
-    posed scan's cold ``tailorme fit`` 2.6 -> 4.0 s on 2 cores; its Outcome's ``seconds["fit"]``
-    holds both models' fits). :attr:`Outcome.sex` holds the pick, both errors and the
-    rule."""
+    posed scan's cold ``tailorme fit`` 2.6 -> 4.0 s on 2 cores; ``seconds["other_sex"]`` of
+    the :class:`Outcome`). :attr:`Outcome.sex` holds the pick, both errors and the rule;
+    where the better model fitted within 5 mm as the scan stands, the other's error is that
+    of its first, unextended fit."""
 
     def __init__(self, pipelines: dict):
         if sorted(pipelines) != ["female", "male"]:
@@ -476,24 +478,38 @@ class EitherSex:
         return chosen, fits[chosen], {"chosen": chosen, "fit_error_outside_e_mm": errors,
                                       "rule": rule}
 
+    def _picked(self, oc: Outcome, report: dict, fitted: ScanFit, t0: float) -> Outcome:
+        """``oc`` with the pick's report and ``seconds["other_sex"]``: the other model's
+        fits (and pose step), so that the seconds still add up to the whole."""
+        other = max(time.perf_counter() - t0 - fitted.seconds - sum(
+            v for k, v in oc.seconds.items() if k not in ("fit", "pose")), 0.0)
+        return replace(oc, sex=report, seconds={**oc.seconds, "other_sex": other})
+
     def fit(self, skin, progress=None, unpose: bool | None = None) -> Outcome:
-        """:meth:`Pipeline.fit` with the model :meth:`pick` chose (its report in ``sex``);
-        ``skin`` as :meth:`pick` takes it."""
+        """:meth:`Pipeline.fit` with the model :meth:`pick` chose (its report in ``sex``;
+        ``seconds``: the chosen model's steps, ``other_sex`` the other's fits); ``skin`` as
+        :meth:`pick` takes it."""
         t0 = time.perf_counter()
         sex, fitted, report = self.pick(skin, progress, unpose)
-        fitted = replace(fitted, seconds=time.perf_counter() - t0)  # both fits: the cost
         oc = self.pipelines[sex].fit(self._skins(skin)[sex], progress, fitted=fitted)
-        return replace(oc, sex=report)
+        return self._picked(oc, report, fitted, t0)
 
     def edit(self, skin, request: EditRequest, progress=None,
              unpose: bool | None = None) -> Outcome:
-        """:meth:`Pipeline.edit` with the model :meth:`pick` chose; ``request`` is checked
-        against both models' ranges before any fit."""
+        """:meth:`Pipeline.edit` with the model :meth:`pick` chose (``seconds`` as in
+        :meth:`fit`). ``request`` must be within one model's ranges before any fit; the model
+        picked checks it again (an error naming its population where only the other takes
+        it)."""
+        errors = []
         for p in self.pipelines.values():
-            p.model.card.check_request(request)
+            try:
+                p.model.card.check_request(request)
+            except InvalidInputError as exc:
+                errors.append(exc)
+        if len(errors) == len(self.pipelines):
+            raise errors[0]
         t0 = time.perf_counter()
         sex, fitted, report = self.pick(skin, progress, unpose)
-        fitted = replace(fitted, seconds=time.perf_counter() - t0)
         oc = self.pipelines[sex].edit(self._skins(skin)[sex], request, progress,
                                       fitted=fitted)
-        return replace(oc, sex=report)
+        return self._picked(oc, report, fitted, t0)
