@@ -27,6 +27,10 @@ wrap (mean absolute coordinate error, Eq. 6, and mean vertex distance), and afte
 post-processing the crossing triangle pairs and the full wrap's vertices outside the skin (E
 included), recounted independently, and whether the last resort was needed.
 
+``--models auto`` fits each body with both shipped models and keeps the nearer, as the CLI
+does when ``--sex`` is left out (:class:`tailorme.shape.pipeline.EitherSex`); ``sex_pick``
+records the pick and both errors, ``sex_right`` whether the pick was the body's sex.
+
 Resumable: each case's record goes to ``--state`` (JSON lines) as it is done.
 
     OMP_NUM_THREADS=1 .venv/bin/python bench/out_of_population.py \\
@@ -159,6 +163,7 @@ def run_case(pipe, template, skin, wrap, noise_mm: float, seed: int) -> dict:
         "fallback": post.fallback_report is not None, "last_resort": lr is not None,
         "untangled": post.untangled, "lifted": post.lifted,
         "quality_passed": bool(oc.quality["passed"]), "notes": list(oc.notes),
+        **({"sex_pick": oc.sex} if oc.sex else {}),
         "seconds": {**{k: float(v) for k, v in oc.seconds.items()}, "wall": wall},
     }
 
@@ -195,6 +200,9 @@ def main(argv=None) -> int:
     ap.add_argument("--method", default="fast")
     ap.add_argument("--pose", default="standing", choices=("standing", "keep"),
                     help="as the CLI's --pose (default standing)")
+    ap.add_argument("--models", default="own", choices=("own", "auto"),
+                    help="own: each body fitted with its sex's model; auto: with both, the "
+                    "nearer kept (the CLI's default, shape.pipeline.EitherSex)")
     ap.add_argument("--state", help="JSON lines of finished cases (resume from it)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
@@ -205,7 +213,7 @@ def main(argv=None) -> int:
     from tailorme.population.anny import AnnyPopulation
     from tailorme.shape.fit import FitConfig
     from tailorme.shape.model import TailorMe
-    from tailorme.shape.pipeline import Pipeline
+    from tailorme.shape.pipeline import EitherSex, Pipeline
     from tailorme.shape.post import POST_COLLISION, PostConfig
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
@@ -218,12 +226,16 @@ def main(argv=None) -> int:
     for sex in a.sex:
         pipe = gen = None
         for case in a.cases:
-            key = f"{sex}/{case}/{a.seed}/{a.noise_mm:g}/{a.method}/{a.pose}"
+            key = f"{sex}/{case}/{a.seed}/{a.noise_mm:g}/{a.method}/{a.pose}" + (
+                "/auto" if a.models == "auto" else "")
             if key not in done:
                 if pipe is None:
-                    pipe = Pipeline(TailorMe.load(sex, template), FitConfig(method=a.method),
-                                    PostConfig(collision=POST_COLLISION.replace(mode="paper")),
-                                    unpose=a.pose == "standing")
+                    def one(s):
+                        return Pipeline(TailorMe.load(s, template), FitConfig(method=a.method),
+                                        PostConfig(collision=POST_COLLISION.replace(
+                                            mode="paper")), unpose=a.pose == "standing")
+                    pipe = (EitherSex({s: one(s) for s in ("female", "male")})
+                            if a.models == "auto" else one(sex))
                     pipe.warm()
                 t0 = time.perf_counter()
                 if case == "mean_skin":
@@ -237,13 +249,17 @@ def main(argv=None) -> int:
                 r = {"key": key, "sex": sex, "case": case, **note, "make_s": make_s,
                      **run_case(pipe, template, skin, wrap, a.noise_mm, a.seed)}
                 keep_record(done, log, r)
+                pick = f", {r['sex_pick']['chosen']} model" if "sex_pick" in r else ""
                 print(f"{key}: fit outside E {r['fit_error_mm']['outside_e']:.1f} mm, wrap "
-                      f"{r['wrap_mae_mm']:.1f} mm, {r['intersections']} / {r['wrap_outside']}",
-                      file=sys.stderr, flush=True)
+                      f"{r['wrap_mae_mm']:.1f} mm, {r['intersections']} / {r['wrap_outside']}"
+                      f"{pick}", file=sys.stderr, flush=True)
             res["cases"].setdefault(sex, {})[case] = done[key]
     rows = [r for s in res["cases"].values() for r in s.values()]
     res["all_clean"] = all(not (r["recount_intersections"] or r["recount_outside"]
                                 or r["intersections"] or r["wrap_outside"]) for r in rows)
+    if a.models == "auto":
+        res["sex_right"] = {f"{r['sex']}/{r['case']}": r["sex_pick"]["chosen"] == r["sex"]
+                            for r in rows if r["case"] != "mean_skin"}
     res["fit_target_met"] = {f"{r['sex']}/{r['case']}": r["fit_error_mm"]["outside_e"]
                              <= TARGET_MM for r in rows}
     res["wall_s"] = time.perf_counter() - t_all

@@ -453,11 +453,13 @@ class EitherSex:
         skins = self._skins(skin)
         pipes = self.pipelines
         first = {k: p.unpose if unpose is None else unpose for k, p in pipes.items()}
-        keeps = {}
+        keeps, keep_s = {}, {}
         for k, p in pipes.items():
             if first[k]:
                 say("fit")
+                t0 = time.perf_counter()
                 keeps[k] = p.fitter(skins[k], extend=False)
+                keep_s[k] = time.perf_counter() - t0
         kept = {k: fit_errors_mm(r.layers[0].skin, r.target[0], self.template)["outside_e"]
                 for k, r in keeps.items()}
         near = [k for k, e in kept.items() if e <= pipes[k].unpose_above_mm]
@@ -475,8 +477,9 @@ class EitherSex:
             rule = "both models fitted to the end; the lower error outside E"
             errors = {k: round(f.error_mm, 3) for k, f in fits.items()}
         chosen = min(fits, key=lambda k: fits[k].error_mm)
-        return chosen, fits[chosen], {"chosen": chosen, "fit_error_outside_e_mm": errors,
-                                      "rule": rule}
+        fitted = replace(fits[chosen], seconds=fits[chosen].seconds + keep_s.get(chosen, 0.0))
+        return chosen, fitted, {"chosen": chosen, "fit_error_outside_e_mm": errors,
+                                "rule": rule}
 
     def _picked(self, oc: Outcome, report: dict, fitted: ScanFit, t0: float) -> Outcome:
         """``oc`` with the pick's report and ``seconds["other_sex"]``: the other model's
