@@ -415,10 +415,12 @@ class EitherSex:
     topology (arms from hanging to overhead, one up and one down, elbows bent 60-90
     degrees, Anny's heaviest), two registered raw scans, 3 open-v1 and 12 real-v2
     population skins, and two raw scans registered once per sex: the right model every
-    time, 1.1-8.9 mm nearer than the other outside E (the wrong model's pose fit ended
+    time, 1.1-8.9 mm nearer than the other outside E, and on the 12 bodies of
+    ``bench/out_of_population.py --models auto`` 1.4-9.4 mm (the wrong model's pose fit ended
     6.8-15.6 mm from the skin, the right one's 0.1-3.1 mm). The price: a second fit as the
     scan stands and, where the pose step is due, a second pose step and standing fit (a
-    posed scan's cold ``tailorme fit`` 2.6 -> 4.0 s on 2 cores; ``seconds["other_sex"]`` of
+    posed scan's cold ``tailorme fit`` 2.6 -> 4.0 s on 2 cores in a fast spell, 3.8 -> 6.2 s in
+    a slow one; ``seconds["other_sex"]`` of
     the :class:`Outcome`). :attr:`Outcome.sex` holds the pick, both errors and the rule;
     where the better model fitted within 5 mm as the scan stands, the other's error is that
     of its first, unextended fit."""
