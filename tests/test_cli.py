@@ -239,7 +239,7 @@ def test_evaluate_bad_checkpoint_is_one_line_exit_2(tmp_path):
 def test_an_edit_request_needs_one_model_that_takes_it():
     """``--sex auto`` checks an edit before the fit against both models: a waist target only
     the female population reaches passes (the pick checks it again), one neither does not."""
-    from tailorme.app.cli import check_request
+    from tailorme.shape.card import check_request_any as check_request
     from tailorme.errors import InvalidInputError
     from tailorme.shape.card import ModelCard
     from tailorme.shape.edit import EditRequest

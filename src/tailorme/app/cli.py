@@ -91,7 +91,8 @@ def _cards(model: Optional[Path], sex: FitSex | None) -> tuple[FitSex, dict]:
     if sex is None and model is not None:
         from ..shape.card import ModelCard
 
-        sex = FitSex(ModelCard.read(model).sex)
+        card = ModelCard.read(model)
+        return FitSex(card.sex), {card.sex: card}
     sex = FitSex.AUTO if sex is None else sex
     if sex == FitSex.AUTO and model is not None:
         raise InvalidInputError("--sex auto picks between the two shipped models: give "
@@ -127,19 +128,6 @@ def _pipeline(card, device: str, method: str, collisions: str, bones: bool = Tru
     return Pipeline(m, FitConfig(method=method),
                     PostConfig(collision=POST_COLLISION.replace(mode=collisions), bones=bones),
                     edit)
-
-
-def check_request(cards, request) -> None:
-    """Refuse ``request`` before any fit unless one of the models (``cards``) takes it: with
-    two (``--sex auto``) the one picked checks it again after the fit."""
-    errors = []
-    for card in cards:
-        try:
-            return card.check_request(request)
-        except InvalidInputError as exc:
-            errors.append(exc)
-    if errors:
-        raise errors[0]
 
 
 def _sex_said(oc) -> str:
@@ -433,6 +421,7 @@ def edit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="S
     """Fit skins, change measurements locally (delta manipulation), post-process, export."""
     from ..core.measure import format_table
     from ..core.template import load_template
+    from ..shape.card import check_request_any
     from ..shape.edit import HOLDS, EditConfig, EditRequest
 
     t0 = time.perf_counter()
@@ -448,7 +437,7 @@ def edit_cmd(skins: list[Path] = typer.Argument(..., help=SCANS_HELP, metavar="S
         raise InvalidInputError("nothing to edit: give a measurement change, --target or "
                                 "--latent")
     (sex, cards), template = _cards(model, sex), load_template()
-    check_request(cards.values(), request)
+    check_request_any(cards.values(), request)
 
     def describe(oc):
         worst = max(oc.edit_errors_mm.values(), key=abs, default=0.0)

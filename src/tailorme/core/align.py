@@ -143,18 +143,26 @@ def _kabsch(x: np.ndarray, m: np.ndarray):
     return out
 
 
-def _edges(template: Template) -> tuple[np.ndarray, np.ndarray]:
-    """The skin's unique edges (E, 2) and their lengths on the mean skin (E,) m, those shorter
-    than the median raised to it (so a sliver's edge is not broken by a millimetre)."""
+def _edges(template: Template) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+    """The skin's unique edges (E, 2), their lengths on the mean skin (E,) m (those shorter
+    than the median raised to it, so a sliver's edge is not broken by a millimetre), the mean
+    skin's size (:func:`_size`) and each vertex's number of edges (23752,)."""
     def build():
         from ..mesh.geometry import edges  # numba's import only where a skin is checked
 
         e = edges(template.skin_faces)
         m = template.mean_skin
         length = np.linalg.norm(m[e[:, 0]] - m[e[:, 1]], axis=1)
-        return e, np.maximum(length, np.median(length))
+        return (e, np.maximum(length, np.median(length)), _size(m),
+                np.bincount(e.ravel(), minlength=len(m)))
 
     return template.derived(("align", "edges"), build)
+
+
+def _size(x: np.ndarray) -> float:
+    """A body's size: the median distance of (n, 3) points from their per-axis median, so that
+    a few vertices thrown far away do not change it."""
+    return float(np.median(np.linalg.norm(x - np.median(x, axis=0), axis=1)))
 
 
 def _trunk(template: Template) -> np.ndarray:
@@ -170,15 +178,12 @@ def _trunk(template: Template) -> np.ndarray:
     return template.derived(("align", "trunk"), build)
 
 
-def _stretch(x: np.ndarray, template: Template) -> np.ndarray:
-    """(E,) length of each template edge on ``x`` (23752, 3) over its mean-skin length, both
-    scaled to the body's size (the median distance from the per-axis median, so that a few
-    vertices thrown far away do not shrink every other edge)."""
-    e, length = _edges(template)
-    m = template.mean_skin
-    size = float(np.median(np.linalg.norm(x - np.median(x, axis=0), axis=1))) / float(
-        np.median(np.linalg.norm(m - np.median(m, axis=0), axis=1)))
-    return np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1) / (max(size, 1e-300) * length)
+def _broken(x: np.ndarray, template: Template) -> np.ndarray:
+    """(E,) whether each template edge is over :data:`ORDER_EDGE_FACTOR` times its mean-skin
+    length on ``x`` (23752, 3), both scaled to the body's size (:func:`_size`)."""
+    e, length, mean_size, _ = _edges(template)
+    scale = max(_size(x) / mean_size, 1e-300)
+    return np.linalg.norm(x[e[:, 0]] - x[e[:, 1]], axis=1) > ORDER_EDGE_FACTOR * scale * length
 
 
 def broken_edges(x: np.ndarray, template: Template) -> float:
@@ -186,22 +191,22 @@ def broken_edges(x: np.ndarray, template: Template) -> float:
     :data:`ORDER_EDGE_FACTOR` times their mean-skin length, both scaled to the body's size:
     near 0 for a body in the template's vertex order in any pose and units, near 1 for
     another order."""
-    return float(np.mean(_stretch(x, template) > ORDER_EDGE_FACTOR))
+    return float(np.mean(_broken(x, template)))
+
+
+def stray_vertices(x: np.ndarray, template: Template, broken: np.ndarray | None = None
+                   ) -> np.ndarray:
+    """Indices of the vertices of ``x`` (23752, 3) all of whose edges are broken
+    (``broken``: :func:`_broken` of ``x``, when known): points a damaged registration threw
+    away from their neighbours."""
+    e, _, _, degree = _edges(template)
+    broken = _broken(x, template) if broken is None else broken
+    return np.flatnonzero(np.bincount(e[broken].ravel(), minlength=len(x)) == degree)
 
 
 def _strays(k: int) -> str:
     return ("1 vertex lies away from all its neighbours" if k == 1 else
             f"{k} vertices lie away from all their neighbours")
-
-
-def stray_vertices(x: np.ndarray, template: Template) -> np.ndarray:
-    """Indices of the vertices of ``x`` (23752, 3) all of whose edges are broken
-    (:func:`broken_edges`): points a damaged registration threw away from their neighbours."""
-    e, _ = _edges(template)
-    broken = _stretch(x, template) > ORDER_EDGE_FACTOR
-    n = len(x)
-    return np.flatnonzero(np.bincount(e[broken].ravel(), minlength=n)
-                          == np.bincount(e.ravel(), minlength=n))
 
 
 def _orientation_problem(rotation: np.ndarray, mirrored: bool) -> str | None:
@@ -259,14 +264,15 @@ def align_skin(skin: np.ndarray, template: Template, *, name: str = "skin",
             f"{name}: the body's centre is {np.abs(centre).max():.3g} units from the origin, "
             f"too far to keep its shape in floating point: move it near the origin")
     xc = xc / extent  # centred, largest magnitude 1
-    broken = broken_edges(xc, template)
+    edge_broken = _broken(xc, template)
+    broken = float(np.mean(edge_broken))
     if broken > ORDER_BROKEN_EDGES:
         raise InvalidInputError(
             f"{name}: the vertices are not in the template's vertex order ({100 * broken:.1f} % "
             f"of the template's edges are stretched over {ORDER_EDGE_FACTOR:g} times their "
             f"length, a registered body in any pose has none): the skin must be registered to "
             f"the template first ({N_SKIN} vertices in the template's order)")
-    stray = stray_vertices(xc, template)
+    stray = stray_vertices(xc, template, edge_broken)
     body = np.setdiff1d(np.arange(N_SKIN), stray)
     if len(stray):  # out of the height, the up axis and the checks; refused when far away
         core = xc[body] - _centroid(xc[body])

@@ -153,3 +153,16 @@ class ModelCard:
                 raise InvalidInputError(
                     f"latent {int(idx)} = {float(v):g} is outside {lo:.2f} .. {hi:.2f} "
                     f"(mean +-{LATENT_SD:g} SD of that entry over {who})")
+
+
+def check_request_any(cards, request) -> None:
+    """Raise :meth:`ModelCard.check_request`'s error of the first of ``cards`` unless one of
+    them takes ``request`` (``--sex auto``: the model picked after the fit checks it again)."""
+    errors = []
+    for card in cards:
+        try:
+            return card.check_request(request)
+        except InvalidInputError as exc:
+            errors.append(exc)
+    if errors:
+        raise errors[0]

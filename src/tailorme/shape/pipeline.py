@@ -29,8 +29,8 @@ from typing import Iterator
 
 import numpy as np
 
+from .card import check_request_any
 from .edit import EditConfig, Editor, EditRequest, body_regions
-from ..errors import InvalidInputError
 from .fit import FitConfig, Fitter
 from ..core.layers import Layers
 from ..core.measure import measure, measure_wrap
@@ -505,14 +505,7 @@ class EitherSex:
         :meth:`fit`). ``request`` must be within one model's ranges before any fit; the model
         picked checks it again (an error naming its population where only the other takes
         it)."""
-        errors = []
-        for p in self.pipelines.values():
-            try:
-                p.model.card.check_request(request)
-            except InvalidInputError as exc:
-                errors.append(exc)
-        if len(errors) == len(self.pipelines):
-            raise errors[0]
+        check_request_any([p.model.card for p in self.pipelines.values()], request)
         t0 = time.perf_counter()
         sex, fitted, report = self.pick(skin, progress, unpose)
         oc = self.pipelines[sex].edit(self._skins(skin)[sex], request, progress,
