@@ -288,3 +288,74 @@ def test_gather_csr_backward_matches_index_select():
     (x.index_select(1, index) * w).sum().backward()
     assert torch.allclose(fast, x.grad, atol=1e-12)
     assert torch.all(fast[:, 7:] == 0)
+
+
+def test_row_mix_is_the_gather_and_weighted_sum_and_its_gradient():
+    """The CSR form of the up-sampling and of the projected output layer (:class:`RowMix`, the
+    fits' CPU path) gives the gather form's values and input gradient."""
+    from tailorme.learn.network import pool_up, row_mix, spiral_conv, projected_index
+
+    g = torch.Generator().manual_seed(3)
+    index = torch.randint(0, 9, (30, 3), generator=g)  # rows 9..11 of x are never read
+    weight = torch.rand(30, 3, generator=g)
+    x = torch.randn(2, 12, 5, generator=g)
+    outs, grads = [], []
+    for mix in (None, row_mix(index, weight, 12)):
+        xg = x.clone().requires_grad_(True)
+        y = pool_up(xg, index, weight, mix=mix)
+        (y * torch.arange(y.numel()).reshape(y.shape).sin()).sum().backward()
+        outs.append(y.detach()), grads.append(xg.grad)
+    assert outs[0].shape == (2, 30, 5) and torch.equal(outs[0], outs[1])
+    torch.testing.assert_close(grads[0], grads[1])
+    assert torch.all(grads[1][:, 9:] == 0)
+    spiral = torch.randint(0, 12, (7, 4), generator=g)
+    w, b = torch.randn(2, 4 * 5, generator=g), torch.randn(2, generator=g)
+    mix = row_mix(projected_index(spiral).reshape(7, 4), None, 12 * 4)
+    outs, grads = [], []
+    for m in (None, mix):
+        xg = x.clone().requires_grad_(True)
+        y = spiral_conv(xg, spiral, w, b, mix=m)
+        y.square().sum().backward()
+        outs.append(y.detach()), grads.append(xg.grad)
+    torch.testing.assert_close(outs[0], outs[1])
+    torch.testing.assert_close(grads[0], grads[1])
+    # not used where it does not pay: float64, or batches above CSR_MAX_BATCH
+    from tailorme.learn.network import CSR_MAX_BATCH, _mixes
+    assert _mixes(x, mix) and not _mixes(x.double(), mix) and not _mixes(x, None)
+    assert not _mixes(torch.zeros(CSR_MAX_BATCH + 1, 12, 5), mix)
+
+
+def test_encoder_at_the_kept_rows_is_conv_elu_down(small_net):
+    """The encoder evaluates each conv only at the vertices its down-sampling keeps: the same
+    codes and gradients as conv -> ELU -> select at every vertex."""
+    import torch.nn.functional as F
+
+    import copy
+
+    net, h = small_net
+    net = copy.deepcopy(net).double()  # float64: equal up to the order of the sums
+    g = torch.Generator().manual_seed(5)
+    x = torch.as_tensor(h.vertices[0]) + 0.05 * torch.randn(2, h.n(0), 3, generator=g,
+                                                             dtype=torch.float64)
+    outs, grads = [], []
+    for full in (False, True):
+        xg = x.clone().requires_grad_(True)
+        if full:
+            hh = net.normalize(xg)
+            for conv, down in zip(net.enc, net.down):
+                hh = down(F.elu(conv(hh)))
+            z = net.enc_lin(hh.reshape(2, -1))
+        else:
+            z = torch.cat(net.encode(xg), 1)
+        z.square().sum().backward()
+        outs.append(z.detach()), grads.append(xg.grad)
+    torch.testing.assert_close(outs[0], outs[1], rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-10, atol=1e-10)
+    assert float(grads[0].abs().sum()) > 0
+    # level 0 is every output row; deeper levels are subsets of the one above
+    rows = [net.level_rows(l) for l in range(len(net.down) + 1)]
+    assert np.array_equal(rows[0], np.arange(h.n(0)))
+    assert all(np.isin(b, a).all() and len(b) == h.n(l + 1)
+               for l, (a, b) in enumerate(zip(rows, rows[1:])))
+    with pytest.raises(ValueError, match="level"):
+        net.level_rows(len(net.down) + 1)

@@ -7,8 +7,8 @@ Network (:class:`TailorMeNet`, the reference ``AE`` layout of SpiralNet++):
 
 * input (B, 37143, 3) metres, normalised per coordinate by the training mean / std (buffers
   ``x_mean``, ``x_std``, set with :meth:`TailorMeNet.set_statistics`);
-* encoder: for level l = 0..3, SpiralConv (channels [32, 32, 32, 64]) -> ELU -> down-sample;
-  flatten; Linear(n_4 * 64 -> 96) split into z_skel (48) and z_soft (48);
+* encoder: for level l = 0..3, SpiralConv (channels [32, 32, 32, 64]) -> ELU -> down-sample
+  (evaluated only at the vertices the down-sampling keeps, a selection); flatten; Linear(n_4 * 64 -> 96) split into z_skel (48) and z_soft (48);
 * code (103) = [z_skel, m_skel (3), z_soft, m_soft (4)] (:mod:`tailorme.learn.latent`), the seven
   measurements (metres, :data:`tailorme.core.measure.MEASUREMENTS` order) z-scored by the buffers
   ``m_mean``, ``m_std``;
@@ -132,12 +132,8 @@ class _Gather(torch.autograd.Function):
         crow = ctx.crow
         if len(crow) - 1 < ctx.n_in:  # trailing rows no index refers to
             crow = torch.cat([crow, crow[-1:].expand(ctx.n_in + 1 - len(crow))])
-        with warnings.catch_warnings():  # "sparse CSR support is in beta"
-            warnings.simplefilter("ignore", UserWarning)
-            gt = torch.sparse_csr_tensor(crow, ctx.col,
-                                         torch.ones(len(ctx.col), dtype=grad.dtype,
-                                                    device=grad.device),
-                                         size=(ctx.n_in, grad.shape[1]), check_invariants=False)
+        gt = _csr(crow, ctx.col, torch.ones(len(ctx.col), dtype=grad.dtype, device=grad.device),
+                  (ctx.n_in, grad.shape[1]))
         return torch.stack([gt @ g.contiguous() for g in grad]), None, None, None
 
 
@@ -151,6 +147,67 @@ def gather(x: torch.Tensor, index: torch.Tensor, transpose=None) -> torch.Tensor
     return _Gather.apply(x, index, *transpose)
 
 
+def _csr(crow, col, values, size) -> torch.Tensor:
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, col, values, size=size, check_invariants=False)
+
+
+@dataclass(frozen=True, eq=False)
+class RowMix:
+    """A fixed sparse mix of rows, y = M x (M (n_out, n_in) CSR, k entries per row, in the
+    order given), and its transpose for the backward. Why: the up-sampling's and the
+    projected output layer's gather + weighted sum as one CSR product each way are 8x faster
+    than the gather, product and sum with their backward (level 0 of a fit decode on 2 cores:
+    0.84 -> 0.10 ms forward); every row sums its entries in the same order as before, so
+    the up-sampling is bit for bit the gather form's."""
+
+    m: torch.Tensor
+    mt: torch.Tensor
+
+    def __deepcopy__(self, memo):  # constant tables (and sparse storage cannot be copied)
+        return self
+
+
+def row_mix(index: torch.Tensor, weight: torch.Tensor | None, n_in: int) -> RowMix:
+    """The :class:`RowMix` of ``y_v = sum_k weight[v, k] x[index[v, k]]`` (``index`` (n, k)
+    int64, ``weight`` (n, k), None for ones) over ``n_in`` input rows."""
+    n, k = index.shape
+    crow = torch.arange(0, n * k + 1, k, dtype=torch.long, device=index.device)
+    values = (torch.ones(n * k, device=index.device) if weight is None
+              else weight.reshape(-1).to(torch.float32))
+    m = _csr(crow, index.reshape(-1), values, (n, n_in))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        mt = m.t().to_sparse_csr()
+    return RowMix(m, mt)
+
+
+class _Mix(torch.autograd.Function):
+    """``M x[b]`` per batch row with the backward ``M^T g[b]`` (:class:`RowMix`)."""
+
+    @staticmethod
+    def forward(ctx, x, m, mt):
+        ctx.mt = mt
+        return torch.stack([m @ xb for xb in x])
+
+    @staticmethod
+    def backward(ctx, grad):
+        return torch.stack([ctx.mt @ g.contiguous() for g in grad]), None, None
+
+
+def mix_rows(x: torch.Tensor, mix: RowMix) -> torch.Tensor:
+    """(B, n_in, C) float32 -> (B, n_out, C): :class:`RowMix` ``mix`` applied per batch row."""
+    return _Mix.apply(x.contiguous(), mix.m, mix.mt)
+
+
+def _mixes(x: torch.Tensor, mix: RowMix | None) -> bool:
+    """Whether to evaluate a gather + sum as ``mix``: on CPU, in float32, for batches of at
+    most :data:`CSR_MAX_BATCH` (the fits; training keeps the gather form)."""
+    return (mix is not None and x.device.type == "cpu" and x.dtype == torch.float32
+            and x.shape[0] <= CSR_MAX_BATCH)
+
+
 def projected_index(spiral: torch.Tensor) -> torch.Tensor:
     """(N * S,) rows of the projected table read by the "project, then gather" form of
     :func:`spiral_conv`: entry (v, k) reads row ``spiral[v, k] * S + k``."""
@@ -159,7 +216,8 @@ def projected_index(spiral: torch.Tensor) -> torch.Tensor:
 
 
 def spiral_conv(x: torch.Tensor, spiral: torch.Tensor, weight: torch.Tensor,
-                bias: torch.Tensor | None, transpose=None, projected=None) -> torch.Tensor:
+                bias: torch.Tensor | None, transpose=None, projected=None,
+                mix: RowMix | None = None) -> torch.Tensor:
     """(B, N, C) -> (B, N, C_out): gather the S spiral neighbours, concatenate, linear map.
 
     ``spiral`` (N, S) int64; ``weight`` (C_out, S * C); neighbour-major order (entry s of the
@@ -167,7 +225,8 @@ def spiral_conv(x: torch.Tensor, spiral: torch.Tensor, weight: torch.Tensor,
     "project, then gather and sum" (``y_v = sum_s W_s x_spiral[v,s]``), which moves C_out / C of
     the memory (the final 32 -> 3 layer). ``transpose``: see :func:`gather`; ``projected``:
     ``(index, crow, col)``, :func:`projected_index` and its :func:`transpose_csr`, the same
-    for the projected form (its scatter-add backward was a fifth of a fit step on 2 cores).
+    for the projected form (its scatter-add backward was a fifth of a fit step on 2 cores);
+    ``mix``: the projected form's gather and sum as a :class:`RowMix` (see :func:`_mixes`).
     """
     b, n_in, c = x.shape
     n, s = spiral.shape
@@ -175,6 +234,9 @@ def spiral_conv(x: torch.Tensor, spiral: torch.Tensor, weight: torch.Tensor,
     if o < c:
         w = weight.reshape(o, s, c).permute(2, 1, 0).reshape(c, s * o)
         p = (x @ w).reshape(b, n_in * s, o)  # row u * s + k: W_k x_u
+        if _mixes(p, mix):
+            y = mix_rows(p, mix)
+            return y if bias is None else y + bias
         index, tr = ((projected_index(spiral), None) if projected is None
                      else (projected[0], projected[1:]))
         y = gather(p, index, tr).reshape(b, n, s, o).sum(2)
@@ -189,8 +251,11 @@ def pool_down(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 
 def pool_up(x: torch.Tensor, index: torch.Tensor, weight: torch.Tensor,
-            transpose=None) -> torch.Tensor:
-    """(B, n_coarse, C) -> (B, n_fine, C): U x with rows ``index`` (n_fine, 3), ``weight``."""
+            transpose=None, mix: RowMix | None = None) -> torch.Tensor:
+    """(B, n_coarse, C) -> (B, n_fine, C): U x with rows ``index`` (n_fine, 3), ``weight``;
+    ``mix``: U as a :class:`RowMix` (see :func:`_mixes`)."""
+    if _mixes(x, mix):
+        return mix_rows(x, mix)
     b, _, c = x.shape
     n, k = index.shape
     g = gather(x, index.reshape(-1), transpose).reshape(b, n, k, c)
@@ -206,6 +271,7 @@ class ConvTables:
     spiral: torch.Tensor
     transpose: tuple | None = None
     projected: tuple | None = None
+    mix: RowMix | None = None  # the projected form as a RowMix
 
 
 @dataclass(frozen=True, eq=False)
@@ -216,12 +282,25 @@ class UpTables:
     index: torch.Tensor
     weight: torch.Tensor
     transpose: tuple | None = None
+    mix: RowMix | None = None
 
 
 def _renumber(index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(kept, local)``: the sorted distinct entries of ``index`` and ``index`` renumbered
     into them (``kept[local] == index``)."""
     return torch.unique(index, return_inverse=True)
+
+
+def _plan_tables(spiral: torch.Tensor, n_read: int, projected: bool, cpu: bool) -> ConvTables:
+    """The :class:`ConvTables` of a layer evaluated on the rows of ``spiral`` (N, S), renumbered
+    into the ``n_read`` rows it reads; ``projected``: the layer's "project, then gather" form
+    (the same tables as the full layer's, so the rows are bit for bit the full layer's)."""
+    if not projected:
+        return ConvTables(spiral, transpose_csr(spiral, n_read))
+    index = projected_index(spiral)
+    return ConvTables(spiral, None, (index, *transpose_csr(index, n_read * spiral.shape[1])),
+                      row_mix(index.reshape(spiral.shape), None, n_read * spiral.shape[1])
+                      if cpu else None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -269,18 +348,23 @@ class SpiralConv(nn.Module):
             self.register_buffer("p_index", index, persistent=False)
             self.register_buffer("p_crow", crow, persistent=False)
             self.register_buffer("p_col", col, persistent=False)
+        self._mix = None  # the projected form's RowMix, built on first use on the CPU
 
     def tables(self) -> "ConvTables":
         """The full-resolution tables of this layer."""
-        proj = ((self.p_index, self.p_crow, self.p_col) if self.out_channels < self.in_channels
-                else None)
-        return ConvTables(self.spiral, (self.t_crow, self.t_col), proj)
+        if self.out_channels >= self.in_channels:
+            return ConvTables(self.spiral, (self.t_crow, self.t_col))
+        if self._mix is None and self.spiral.device.type == "cpu":
+            self._mix = row_mix(self.p_index.reshape(self.spiral.shape), None,
+                                len(self.p_crow) - 1)
+        return ConvTables(self.spiral, (self.t_crow, self.t_col),
+                          (self.p_index, self.p_crow, self.p_col), self._mix)
 
     def forward(self, x: torch.Tensor, tables: "ConvTables | None" = None) -> torch.Tensor:
         """``tables``: the layer on other rows (a :class:`DecodePlan` level), else all."""
         tb = tables or self.tables()
         return spiral_conv(x, tb.spiral, self.linear.weight, self.linear.bias, tb.transpose,
-                           tb.projected)
+                           tb.projected, tb.mix)
 
 
 class Down(nn.Module):
@@ -303,13 +387,16 @@ class Up(nn.Module):
         crow, col = transpose_csr(self.index, int(self.index.max()) + 1)
         self.register_buffer("t_crow", crow, persistent=False)
         self.register_buffer("t_col", col, persistent=False)
+        self._mix = None  # the RowMix of U, built on first use on the CPU
 
     def tables(self) -> "UpTables":
-        return UpTables(self.index, self.weight, (self.t_crow, self.t_col))
+        if self._mix is None and self.index.device.type == "cpu":
+            self._mix = row_mix(self.index, self.weight, len(self.t_crow) - 1)
+        return UpTables(self.index, self.weight, (self.t_crow, self.t_col), self._mix)
 
     def forward(self, x, tables: "UpTables | None" = None):
         tb = tables or self.tables()
-        return pool_up(x, tb.index, tb.weight, tb.transpose)
+        return pool_up(x, tb.index, tb.weight, tb.transpose, tb.mix)
 
 
 class TailorMeNet(nn.Module):
@@ -340,6 +427,11 @@ class TailorMeNet(nn.Module):
         self.enc = nn.ModuleList(SpiralConv(3 if l == 0 else ch[l - 1], ch[l], spir[l])
                                  for l in range(L))
         self.down = nn.ModuleList(Down(d) for d in hierarchy.down)
+        # each encoder conv is evaluated only at the vertices its down-sampling keeps (a
+        # selection, so the same features; the rest were computed and dropped: 2.7 of the
+        # 5.4 ms of an encoder pass on 2 cores)
+        for l, (conv, down) in enumerate(zip(self.enc, self.down)):
+            self.register_buffer(f"enc_spiral{l}", conv.spiral[down.index], persistent=False)
         self.enc_lin = nn.Linear(self.n_coarse * ch[-1], cfg.n_latent)
         self.dec_lin = nn.Linear(cfg.n_code, self.n_coarse * ch[-1])
         self.up = nn.ModuleList(Up(i, w) for i, w in zip(hierarchy.up_index, hierarchy.up_weight))
@@ -408,8 +500,8 @@ class TailorMeNet(nn.Module):
         """(B, N, 3) metres -> (z_skel (B, 48), z_soft (B, 48))."""
         self._check(x)
         h = self.normalize(x)
-        for conv, down in zip(self.enc, self.down):
-            h = down(F.elu(conv(h)))
+        for l, conv in enumerate(self.enc):  # conv -> ELU -> down-sample, at the kept rows
+            h = F.elu(conv(h, ConvTables(getattr(self, f"enc_spiral{l}"))))
         z = self.enc_lin(h.reshape(h.shape[0], -1))
         return z[:, :self.layout.n_skel], z[:, self.layout.n_skel:]
 
@@ -435,23 +527,34 @@ class TailorMeNet(nn.Module):
             return self.denormalize(self.out(h))
         return self.out(h, plan.out) * self.x_std[plan.rows] + self.x_mean[plan.rows]
 
+    def level_rows(self, level: int) -> np.ndarray:
+        """(n_level,) int64 rows of the output (level 0) kept at hierarchy level ``level``
+        (down-sampling is a selection, so they are evenly spread over both meshes)."""
+        if not 0 <= level <= len(self.down):
+            raise ValueError(f"level must be within 0 .. {len(self.down)}")
+        rows = torch.arange(self.n_vertices, device=self.x_mean.device)
+        for down in self.down[:level]:
+            rows = rows[down.index]
+        return rows.cpu().numpy()
+
     def decode_plan(self, rows) -> DecodePlan:
         """The :class:`DecodePlan` of output rows ``rows`` (R,) (on this module's device;
         build it after moving the module)."""
         rows = torch.as_tensor(np.asarray(rows), dtype=torch.long, device=self.x_mean.device)
         if rows.ndim != 1 or not len(rows) or rows.min() < 0 or rows.max() >= self.n_vertices:
             raise ValueError(f"rows must be a non-empty 1-d array of rows < {self.n_vertices}")
-        sp = self.out.spiral[rows]
-        need, local = _renumber(sp)  # level-0 features the output layer reads
-        s = sp.shape[1]
-        index = projected_index(local)
-        out = ConvTables(local, None, (index, *transpose_csr(index, len(need) * s)))
+        cpu = rows.device.type == "cpu"
+        need, local = _renumber(self.out.spiral[rows])  # level-0 features the output reads
+        out = _plan_tables(local, len(need), True, cpu)
         up, conv = [None] * len(self.dec), [None] * len(self.dec)
         for l in range(len(self.dec)):  # fine to coarse: what each layer reads of the coarser
             read, local = _renumber(self.dec[l].spiral[need])
-            conv[l] = ConvTables(local, transpose_csr(local, len(read)))
+            dec = self.dec[l]
+            conv[l] = _plan_tables(local, len(read), dec.out_channels < dec.in_channels, cpu)
             need, local = _renumber(self.up[l].index[read])
-            up[l] = UpTables(local, self.up[l].weight[read], transpose_csr(local, len(need)))
+            w = self.up[l].weight[read]
+            up[l] = UpTables(local, w, transpose_csr(local, len(need)),
+                             row_mix(local, w, len(need)) if cpu else None)
         top = None if len(need) == self.n_coarse else need
         return DecodePlan(rows, top, tuple(up), tuple(conv), out)
 

@@ -152,6 +152,10 @@ class TailorMe:
         rows first, then skin rows offset by 13391); build it after :meth:`to`."""
         return self.net.decode_plan(rows)
 
+    def level_rows(self, level: int) -> np.ndarray:
+        """(n,) sample rows kept at the network's hierarchy level ``level`` (wrap rows first)."""
+        return self.net.level_rows(level)
+
     def decode_layers(self, code) -> list[Layers]:
         """Decoded :class:`Layers` (float64) of each row of ``code``."""
         x = self.decode(code).double().cpu().numpy()
