@@ -68,6 +68,14 @@ parameter, no learning rate. The result is returned in the model's frame: ``targ
 scan moved by -t (``translation`` holds t), which is what post-processing and edits use.
 On a decoded female sample (seed 2) that the centroid alignment moved by 18 mm, the skin
 error was 5.75 mm without it, 3.77 mm with it (3 encoder passes), 3.50 mm for the unmoved body.
+An encoder pass takes that median over the 264 skin vertices outside E that hierarchy level 3
+keeps (:data:`PASS_LEVEL`; evenly spread), not all 13,391: its decode then evaluates 15,756
+level-0 rows instead of 27,066 (7.2 against 10.6 ms on 2 cores; median fast fit of 10
+female test subjects 0.224 -> 0.213 s); the refinement still uses every row. Outside E /
+wrap against the truth (mm), all rows -> level 3: the 10 female test subjects 3.28 / 2.86 ->
+3.21 / 2.75; decoded samples moved by 18 mm (3 per sex) female 3.04 / 3.47 -> 2.82 / 3.16,
+male 2.30 / 2.06 -> 2.33 / 2.17; real-v2 skins in their own poses, fitted as they stand
+(6 per sex) female 8.36 / 8.34 -> 8.34 / 8.34, male 8.48 / 8.58 -> 8.32 / 8.69.
 
 Both are bounded: ``max_steps`` / ``refine_steps`` optimiser steps and ``max_seconds`` of wall
 time (:attr:`FitResult.stopped` says when a bound, not the stopping rule, ended a fit).
@@ -92,6 +100,8 @@ from ..core.template import N_SKIN, N_WRAP
 METHODS = ("fast", "paper")
 #: Weight of the vertices of E in the fast method's data term (see the module notes).
 FAST_E_WEIGHT = 0.0
+#: Hierarchy level whose skin vertices outside E give an encoder pass its translation.
+PASS_LEVEL = 3
 
 
 @dataclass(frozen=True)
@@ -231,9 +241,12 @@ class Fitter:
         wv = np.where(outside[self._rows], 1.0, w)
         self._weights = None if w in (0.0, 1.0) else torch.as_tensor(wv / wv.sum(), device=dev)
         self._fit_plan = model.decode_plan(N_WRAP + self._rows)
-        # an encoder pass reads the decoded wrap and the skin outside E (its translation)
-        self._pass_rows = np.r_[np.arange(N_WRAP), N_WRAP + np.flatnonzero(outside)]
-        self._pass_plan = model.decode_plan(self._pass_rows)
+        # an encoder pass reads the decoded wrap and, for its translation, the skin outside E
+        # at the vertices of hierarchy level PASS_LEVEL (module notes)
+        skin = model.level_rows(PASS_LEVEL)
+        skin = skin[skin >= N_WRAP] - N_WRAP
+        self._pass_skin = skin[outside[skin]]
+        self._pass_plan = model.decode_plan(np.r_[np.arange(N_WRAP), N_WRAP + self._pass_skin])
 
     def _shift(self, decoded_skin, target, outside=None):
         """(B, 1, 3) L1-optimal translation of each decoded skin onto its target ((B, R, 3),
@@ -342,8 +355,7 @@ class Fitter:
         wraps = np.stack([self.guess_wrap(s) for s in target])
         moved = target
         passes = max(1, self.config.encoder_passes)
-        out = self._pass_rows[N_WRAP:] - N_WRAP
-        tgt = torch.as_tensor(target[:, out], device=self.model.device)
+        tgt = torch.as_tensor(target[:, self._pass_skin], device=self.model.device)
         for k in range(passes):
             meas = layout.measurement_matrix({**measure_batch(wraps=wraps, template=t), **girths})
             code = self.model.encode(np.concatenate([wraps, moved], axis=1), meas)
