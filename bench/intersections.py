@@ -124,7 +124,7 @@ def one_body(pipe, template, body, scan, truth_wrap=None, full_check: bool = Tru
     }
     if full_check:
         rec["after"]["full_wrap_intersections"] = count_intersections(skin, post.full_wrap, t)
-    if post.fallback_report is not None:  # the bones before the chain, where it did much
+    if post.fallback_report is not None or lr is not None:  # the bones before a chain that did much
         b0 = pipe.post.bone_embedding(body)
         rec["bones_inside_before"] = bones_inside(body.skin, b0, t)
         rec["bones_max_move_mm"] = float(1000 * np.linalg.norm(post.bones - b0, axis=1).max())

@@ -152,11 +152,35 @@ def test_config(template):
     assert C.CollisionConfig(settle=False).settle_depth is None
     with pytest.raises(AttributeError):
         cfg.margin = 0.0  # frozen
-    for bad in (dict(mode="shapeop"), dict(inner=0), dict(margin=-1.0)):
+    for bad in (dict(mode="shapeop"), dict(inner=0), dict(margin=-1.0), dict(patience=0)):
         with pytest.raises(ValueError):
             C.CollisionConfig(**bad)
     import tailorme
     assert tailorme.CollisionConfig is C.CollisionConfig
+
+
+def test_stall_rule():
+    """A resolve stops once its crossings rose from their low and stayed up (the wrap cannot
+    clear a skin that passes through itself), not while a few sit still as their weights
+    grow, nor once none are left (the settle phase)."""
+    # the heavy woman with hanging arms: a low of 455 at iteration 7, then up
+    heavy = [3917, 2166, 889, 560, 498, 474, 475, 455, 496, 594, 654, 736, 796, 825, 862]
+    first = next(k for k in range(1, len(heavy) + 1) if C.has_stalled(heavy[:k], 6))
+    assert first - 1 == 13  # iteration 13, six after the low
+    assert not C.has_stalled(heavy, None)
+    # the asymmetric body: 9-11 crossings for 14 iterations, then 0
+    asym = [1616, 735, 280, 155, 61, 9, 9, 9, 9, 9, 11, 11, 9, 9, 9, 9, 9, 9, 9, 9, 0]
+    assert not any(C.has_stalled(asym[:k], 6) for k in range(1, len(asym) + 1))
+    assert not C.has_stalled([50, 10, 0, 0, 0, 0, 0, 0, 0, 0], 3)
+    assert C.has_stalled([50, 10, 20, 20, 20], 3) and not C.has_stalled([50, 10, 11, 12, 12], 3)
+
+
+def test_patience_leaves_a_clearing_resolve_alone(template, mean):
+    out = [C.CollisionResolver(template, C.CollisionConfig(settle=False), patience=p)
+           .resolve_wrap(mean.skin, scaled_wrap(mean, 1.2)) for p in (6, None)]
+    assert out[0][1].converged and not out[0][1].stalled
+    assert out[0][1].iterations == out[1][1].iterations
+    np.testing.assert_array_equal(out[0][0], out[1][0])
 
 
 def test_literal_normalisation_drifts(template):

@@ -41,6 +41,9 @@ from .template import N_SKIN, N_WRAP, Template
 
 #: Candidate faces (nearest centroids) of the exact nearest-face search against a layer.
 NEAREST_K = 12
+#: A resolve has stalled (``CollisionConfig.patience``) when its crossings rose this much
+#: above their low, on average over the iterations since.
+STALL_RISE = 1.2
 
 
 def _inputs(skin, wrap, template: Template):
@@ -118,6 +121,20 @@ class CollisionReport:
     max_displacement_mm: float
     seconds: float
     converged: bool
+    #: stopped by ``patience``: the crossings no longer fell (a further round would not help)
+    stalled: bool = False
+
+
+def has_stalled(crossings, patience: int | None) -> bool:
+    """Whether a resolve whose crossings per outer iteration were ``crossings`` (pairs plus
+    outside vertices) has stalled: some are left, the fewest came ``patience`` or more
+    iterations ago, and since then there were on average :data:`STALL_RISE` times as many
+    (see ``CollisionConfig.patience``; None: never)."""
+    if patience is None or not crossings[-1]:
+        return False
+    low_at = int(np.argmin(crossings))  # the first of the fewest
+    return (len(crossings) - 1 - low_at >= patience
+            and float(np.mean(crossings[-patience:])) >= STALL_RISE * crossings[low_at])
 
 
 def _grow(adj: sp.csr_matrix, mask: np.ndarray, rings: int) -> np.ndarray:
@@ -157,6 +174,13 @@ class CollisionConfig:
         0.5 mm in paper mode, off in viewer mode); "no crossing" alone stops ~0.3 mm inside.
     active_rings : unknowns are C grown by this many rings (~1 cm each; the response decays
         within ~10 cm), the rest stays put; ``None`` solves for the whole layer.
+    patience : stop once the crossings (pairs and outside vertices) have not reached a new
+        low in this many outer iterations and were on average :data:`STALL_RISE` times that
+        low since (``None``: run to ``max_outer``; ours, not the paper's). Where the fixed
+        layer passes through itself (a hanging arm's skin through the torso's) no wrap
+        clears it: the count rises again from its low and wanders for all 30 iterations (and
+        for 30 more of the second round). A resolve that clears can also sit at a few
+        crossings for a while as their weights w_i grow (9-11 for 14 iterations, then 0).
     """
 
     margin: float = 0.0025
@@ -170,12 +194,15 @@ class CollisionConfig:
     check_outside: bool = True
     settle: float | bool = True
     active_rings: int | None = 15
+    patience: int | None = 6
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"unknown mode {self.mode!r} (use 'paper' or 'viewer')")
         if self.margin < 0 or self.max_outer < 0 or self.inner < 1 or self.rings < 0:
             raise ValueError("margin, max_outer and rings must be >= 0 and inner >= 1")
+        if self.patience is not None and self.patience < 1:
+            raise ValueError("patience must be >= 1 (or None)")
 
     def replace(self, **changes) -> "CollisionConfig":
         """A copy with the given fields changed."""
@@ -212,7 +239,7 @@ class CollisionResolver:
         self.normalize, self.w_lock, self.rings = bool(cfg.normalize), float(cfg.w_lock), \
             int(cfg.rings)
         self.check_outside, self.active_rings = bool(cfg.check_outside), cfg.active_rings
-        self.settle = cfg.settle_depth
+        self.settle, self.patience = cfg.settle_depth, cfg.patience
         t = template
         soft = t.full_to_cut[t.locked]
         self._wrap_side = dict(faces=t.wrap_faces, hard=np.zeros(N_WRAP, bool),
@@ -269,6 +296,7 @@ class CollisionResolver:
         act = np.ones(n, bool)  # vertices that may have moved since the last check
         pairs, out, counts0 = np.zeros((0, 2), np.int64), np.zeros(n, bool), None
         c_idx = q_pt = q_n = None  # C of the last solve and the pi_S planes it targeted
+        sums, stalled = [], False  # crossings (pairs + outside) per outer iteration
         for it in range(self.max_outer + 1):
             # detect; only faces / vertices of the last active set can have changed
             pairs = grid.update_pairs(pairs, x, faces, act)  # [moving face, fixed face]
@@ -279,11 +307,13 @@ class CollisionResolver:
             coll = (coll | out) & ~hard
             counts = (len(pairs), int(out.sum()))
             counts0, resolved = counts0 or counts, not coll.any()
+            sums.append(sum(counts))
+            stalled = has_stalled(sums, self.patience)
             if self.settle is not None and c_idx is not None:
                 # C of the last solve still short of the margin beneath the planes it targeted
                 d = np.einsum("ij,ij->i", x[c_idx] - q_pt, q_n)
                 coll[c_idx[(d > self.settle - self.margin) & q_n.any(axis=1)]] = True
-            if not coll.any() or it == self.max_outer:
+            if not coll.any() or it == self.max_outer or stalled:
                 break
             hits[coll] += 1  # w_i: 1, +1 for every further iteration still colliding
             grown = _grow(adj, coll, self.rings) & ~hard
@@ -325,7 +355,7 @@ class CollisionResolver:
             iterations=it, initial_intersections=counts0[0], final_intersections=counts[0],
             initial_outside=counts0[1], final_outside=counts[1],
             vertices_moved=int((disp > 1e-5).sum()), max_displacement_mm=float(disp.max() * 1e3),
-            seconds=time.perf_counter() - t0, converged=resolved)
+            seconds=time.perf_counter() - t0, converged=resolved, stalled=stalled)
 
     def _planes(self, x, c_idx, coll, pairs, faces, fixed_v, fixed_f, fixed_n, near, corr, sign):
         """(point, unit wrong-side normal) of the pi_S plane of every vertex of C."""

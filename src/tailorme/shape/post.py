@@ -90,7 +90,8 @@ SIDES = ("wrap", "skin", "none")
 #: Cycles of the last resort (:meth:`PostProcessor._last_resort`) and how many of them
 #: resolve the wrap again after smoothing the skin (the resolve is its costly part).
 LAST_RESORT_CYCLES, RESOLVED_CYCLES = 8, 2
-#: The resolver settings of the chain: the paper's, stopping as soon as nothing crosses.
+#: The resolver settings of the chain: the paper's, stopping as soon as nothing crosses (or
+#: once the crossings stall, ``CollisionConfig.patience``).
 POST_COLLISION = CollisionConfig(settle=False)
 
 
@@ -106,8 +107,8 @@ class PostConfig:
     as nothing crosses, as the paper's does (4-6 outer iterations on fits of the open
     population, 0.5-0.8 s); the population build settles the colliding vertices to the full
     2.5 mm depth instead (13-17 iterations, 1.5-1.9 s).
-    ``fallback``: a resolve that leaves crossings gets a second, wrap-side round, then the
-    last resort (:meth:`PostProcessor._last_resort`: closest-point projection onto the skin's
+    ``fallback``: a resolve that leaves crossings gets a second, wrap-side round (unless it
+    was a wrap-side one that stalled: ``patience`` of the resolver), then the last resort (:meth:`PostProcessor._last_resort`: closest-point projection onto the skin's
     inner offset, the offending region replaced by that offset or shrunk towards a deep
     point, :func:`~tailorme.core.collision.enforce_inside`, and where the skin passes
     through itself the skin smoothed there first), which ends with no crossing and every
@@ -157,7 +158,8 @@ class PostResult:
     intersections: int        # skin/wrap triangle pairs (grid + exact test)
     wrap_outside: int         # full-wrap vertices outside the skin (winding number)
     report: object | None     # the CollisionReport of the resolve
-    fallback_report: object | None = None  # the second round, when the first left crossings
+    #: the second round, when the first left crossings (not after a wrap-side one that stalled)
+    fallback_report: object | None = None
     last_resort: object | None = None      # InsideReport, when the second round left some
     untangled: int = 0        # skin vertices smoothed where the skin passed through itself
     lifted: int = 0
@@ -234,11 +236,13 @@ class PostProcessor:
             s1, w1, report = self._resolve(side, skin, wrap)
             if cfg.fallback and _crossing(report):
                 # the wrap side is the robust one: a skin-side resolve that failed is
-                # dropped and the wrap resolved instead; then the last resort
+                # dropped and the wrap resolved instead (a wrap-side one that stalled would
+                # stall again); then the last resort
                 if side == "wrap":
                     skin, wrap = s1, w1
-                skin, wrap, fb = self._resolve("wrap", skin, wrap)
-                if _crossing(fb):
+                if side != "wrap" or not report.stalled:
+                    skin, wrap, fb = self._resolve("wrap", skin, wrap)
+                if _crossing(fb or report):
                     lap("resolve")
                     skin, wrap, last, untangled = self._last_resort(skin, wrap)
                     lap("last_resort")
