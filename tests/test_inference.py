@@ -409,3 +409,36 @@ def test_either_sex_fits_each_scan_with_its_own_model(model, template):
     assert oc.post.intersections == 0 and oc.fit_errors_mm["outside_e"] < 5.0
     with pytest.raises(ValueError):
         EitherSex({"female": either.pipelines["female"]})
+
+
+def test_either_sex_races_the_pose_fits(model, template, monkeypatch):
+    """A posed woman (arms raised 45 degrees) that neither model fits as she stands: both
+    posable bodies' pose fits race, the male one ends far the farther, so only the female
+    pose step goes on; the pick and its fit are those of fitting both to the end, bit for
+    bit, in less time."""
+    import tailorme.shape.pipeline as P
+    from tailorme.core.align import align_skin
+    from tailorme.register.synthetic import synthetic_scan
+    from tailorme.register.unpose import race_unpose, unpose_skin
+    from tailorme.shape.model import TailorMe
+
+    s = synthetic_scan(template, "female", 0, yaw_deg=0.0, arm_abduction_deg=45.0)
+    skin, _ = align_skin(s.truth_posed, template)
+    either = P.EitherSex({"female": P.Pipeline(model, unpose=True),
+                          "male": P.Pipeline(TailorMe.load("male", template), unpose=True)})
+    picks = {}
+    for ratio in (P.RACE_DROP_RATIO, float("inf")):
+        monkeypatch.setattr(P, "RACE_DROP_RATIO", ratio)
+        picks[ratio] = either.pick(skin)
+    (sex, fit, rep), (sex0, fit0, rep0) = picks.values()
+    assert sex == sex0 == "female", (rep, rep0)
+    assert "pose fit came" in rep["rule"] and rep0["rule"].startswith("both models"), rep
+    assert fit.error_mm == fit0.error_mm > 0 and fit.unposed is not None
+    np.testing.assert_array_equal(fit.result.code, fit0.result.code)
+    assert rep["fit_error_outside_e_mm"]["male"] > 5.0  # its fit as she stands
+    assert 0 < fit.pose_seconds <= fit.seconds
+    # the race and its finish are the whole pose step, bit for bit
+    race = race_unpose(skin, template, "female")
+    u, whole = race.finish(), unpose_skin(skin, template, "female")
+    np.testing.assert_array_equal(u.skin, whole.skin)
+    assert round(race.distance_mm, 3) == min(whole.report["race_mean_distance_mm"])

@@ -458,10 +458,12 @@ def test_fit_of_a_registered_skin_with_the_arms_hanging_or_overhead(tmp_path, te
 
 
 def test_fit_with_sex_auto_takes_the_male_model_for_a_posed_man(tmp_path, template, raw_scan):
-    """``--sex`` left out (auto): a man with his arms raised 45 degrees (the pose step for
-    both models) gets the male model, 4.2 mm outside E against the female model's 6.5 (whose
-    pose fit ends 10.6 mm from the skin); a woman's raw scan is registered once per sex and
-    gets the female model (the man's registered as a woman came out 12.2 mm from his scan)."""
+    """``--sex`` left out (auto): a man with his arms raised 45 degrees (the pose step is due
+    for both models) gets the male model, 4.0 mm outside E: the female posable body's pose
+    fit ends its race 16.5 times as far from him (18.5 against 1.1 mm), so her pose step
+    stops there and her model keeps its fit as he stands (21.7 mm; 6.5 after her whole
+    pose step); a woman's raw scan is registered once per sex and gets the female model
+    (the man's registered as a woman came out 12.2 mm from his scan)."""
     s = synthetic_scan(template, "male", 0, yaw_deg=0.0, arm_abduction_deg=45.0)
     scan = write_mesh(tmp_path / "man.ply", s.truth_posed, template.skin_faces)
     res = run("fit", scan, "-o", tmp_path / "o", "--json", tmp_path / "f.json")
@@ -469,7 +471,8 @@ def test_fit_with_sex_auto_takes_the_male_model_for_a_posed_man(tmp_path, templa
     doc = json.loads((tmp_path / "f.json").read_text())
     sex = doc["sex"]
     assert sex["chosen"] == "male" and doc["model"].split("/")[-1] == "male.safetensors", sex
-    assert sex["rule"].startswith("both models") and doc["pose"]["chosen"] == "standing"
+    assert "male posable body's pose fit came" in sex["rule"], sex
+    assert doc["pose"]["chosen"] == "standing"
     err = sex["fit_error_outside_e_mm"]
     assert err["male"] == round(doc["fit_error_mm"]["outside_e"], 3) < 5.0 < err["female"]
     assert "male model (" in res.stderr and doc["intersections"] == 0

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -114,8 +114,25 @@ def standing_map(body: PosableBody, fit: BodyFit) -> StandingMap:
                        frame=placement_map(corr, True)[0])
 
 
+@dataclass(frozen=True)
+class PoseRace:
+    """:func:`fit_pose_to_skin` stopped after its race: ``distance_mm`` the nearest run's
+    mean distance to the race's targets, ``seconds`` so far; ``finish()`` goes on to the
+    :class:`~.body.BodyFit` the whole fit gives (the same, bit for bit)."""
+
+    distance_mm: float
+    seconds: float
+    finish: Callable[[], BodyFit]
+
+
 def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
                      steps: int = POSE_STEPS) -> BodyFit:
+    """:func:`race_pose_to_skin`, finished."""
+    return race_pose_to_skin(body, skin, template, steps).finish()
+
+
+def race_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
+                      steps: int = POSE_STEPS) -> PoseRace:
     """Fit the posable body (rigid placement, the pose of :data:`~.body.JOINTS`, the
     phenotypes and local changes, each with its prior) to a skin (23752, 3) in template
     topology, metres, +y up: least squares on one template vertex per :data:`POSE_VOXEL`
@@ -125,7 +142,8 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
     (:data:`POSE_ARM_GRID`), the runs of :data:`POSE_GRIDS` race on every
     :data:`POSE_COARSE`-th target for :data:`POSE_RACE` steps; the nearest goes on on all of
     them. At most ``steps`` Gauss-Newton steps, fewer once a step gains less than
-    :data:`POSE_TOL`. -> :class:`~.body.BodyFit` (canonical frame: the skin's)."""
+    :data:`POSE_TOL`. -> a :class:`PoseRace` whose ``finish()`` is the
+    :class:`~.body.BodyFit` (canonical frame: the skin's)."""
     from .frontend import voxel_pick
 
     t_start = time.perf_counter()
@@ -241,22 +259,29 @@ def fit_pose_to_skin(body: PosableBody, skin: np.ndarray, template: Template,
     start = evaluate(coarse, R, t, rv, shape) if any(0 not in g for g in POSE_GRIDS) else None
     runs = [descend(coarse, g, R, t, rv, dict(shape), min(POSE_RACE, steps),
                     first=None if 0 in g else start) for g in POSE_GRIDS]
-    (_, R, t, rv, shape), history, _ = min(runs, key=lambda run: run[0][0])
-    if steps > POSE_RACE:
-        (_, R, t, rv, shape), more, _ = descend(fine, (), R, t, rv, dict(shape),
-                                                steps - POSE_RACE)
-        history = history + more
-    pose = body.pose_tensor(rv.detach())
-    (V_fit, V_st), (T_fit, T_st) = body.exact(shape, torch.cat([pose, body.base]))
-    rvn = rv.double().numpy()
-    angles = group_angles_deg(body.group_of, rvn)
-    report = {"pose_difference_deg": angles, "mean_distance_mm_per_step": history,
-              "race_mean_distance_mm": [round(1000 * run[0][0], 3) for run in runs],
-              "shape": {k: round(v, 4) for k, v in body.anny_values(shape).items()},
-              "seconds": round(time.perf_counter() - t_start, 3)}
-    return BodyFit(shape=shape, rotvecs=rvn, rotation=R, translation=t, vertices=V_fit,
-                   standing=V_st, pose=pose, standing_pose=body.base, transforms=T_fit,
-                   standing_transforms=T_st, report=report)
+    lead = min(runs, key=lambda run: run[0][0])
+    race_s = time.perf_counter() - t_start
+
+    def finish() -> BodyFit:
+        t1 = time.perf_counter()
+        (_, R, t, rv, shape), history, _ = lead
+        if steps > POSE_RACE:
+            (_, R, t, rv, shape), more, _ = descend(fine, (), R, t, rv, dict(shape),
+                                                    steps - POSE_RACE)
+            history = history + more
+        pose = body.pose_tensor(rv.detach())
+        (V_fit, V_st), (T_fit, T_st) = body.exact(shape, torch.cat([pose, body.base]))
+        rvn = rv.double().numpy()
+        angles = group_angles_deg(body.group_of, rvn)
+        report = {"pose_difference_deg": angles, "mean_distance_mm_per_step": history,
+                  "race_mean_distance_mm": [round(1000 * run[0][0], 3) for run in runs],
+                  "shape": {k: round(v, 4) for k, v in body.anny_values(shape).items()},
+                  "seconds": round(race_s + time.perf_counter() - t1, 3)}
+        return BodyFit(shape=shape, rotvecs=rvn, rotation=R, translation=t, vertices=V_fit,
+                       standing=V_st, pose=pose, standing_pose=body.base, transforms=T_fit,
+                       standing_transforms=T_st, report=report)
+
+    return PoseRace(1000.0 * lead[0][0], race_s, finish)
 
 
 class _Targets(NamedTuple):
@@ -332,18 +357,44 @@ class Unposed:
         return self.map.to_posed(x)
 
 
+@dataclass(frozen=True)
+class UnposeRace:
+    """:func:`unpose_skin` stopped after the pose fit's race (:class:`PoseRace`: its
+    ``distance_mm`` and ``seconds``); ``finish()`` -> the :class:`Unposed` that
+    :func:`unpose_skin` gives (the same, bit for bit)."""
+
+    distance_mm: float
+    seconds: float
+    finish: Callable[[], Unposed]
+
+
 def unpose_skin(skin: np.ndarray, template: Template, sex: str, *,
                 name: str = "skin") -> Unposed:
     """Bring a skin (23752, 3) in template topology (metres, +y up, e.g. a checked
     :func:`~tailorme.core.meshio.load_scan` skin) from its own pose (arms raised or lowered,
     elbows bent, head turned) to the model's standing pose; :meth:`Unposed.to_posed` puts a
     result back. ``sex`` picks the posable body."""
+    return race_unpose(skin, template, sex, name=name).finish()
+
+
+def race_unpose(skin: np.ndarray, template: Template, sex: str, *,
+                name: str = "skin") -> UnposeRace:
+    """:func:`unpose_skin` as far as its pose fit's race (:func:`race_pose_to_skin`): where
+    two posable bodies compete for a scan, the nearer can go on alone."""
     t0 = time.perf_counter()
     body = posable_body(template, sex)
-    fit = fit_pose_to_skin(body, skin, template)
-    smap = standing_map(body, fit)
-    standing = smap.to_standing(skin)
-    aligned, rep = align_skin(standing, template, name=name)
-    report = {**fit.report, "alignment": {k: rep[k] for k in ("yaw_deg", "translation_m")},
-              "seconds": round(time.perf_counter() - t0, 3)}
-    return Unposed(skin=aligned, map=smap, align=np.asarray(rep["transform"]), report=report)
+    race = race_pose_to_skin(body, skin, template)
+    race_s = time.perf_counter() - t0
+
+    def finish() -> Unposed:
+        t1 = time.perf_counter()
+        fit = race.finish()
+        smap = standing_map(body, fit)
+        standing = smap.to_standing(skin)
+        aligned, rep = align_skin(standing, template, name=name)
+        report = {**fit.report, "alignment": {k: rep[k] for k in ("yaw_deg", "translation_m")},
+                  "seconds": round(race_s + time.perf_counter() - t1, 3)}
+        return Unposed(skin=aligned, map=smap, align=np.asarray(rep["transform"]),
+                       report=report)
+
+    return UnposeRace(race.distance_mm, race_s, finish)

@@ -54,6 +54,9 @@ UNPOSE_ABOVE_MM = 5.0
 #: the pick; the picks were those of extending first in all 24 (22 took the pose step, 15
 #: of them skipped the extension).
 KEEP_EXTENSION_BELOW = 0.45
+#: :class:`EitherSex`: the other sex's pose step stops after its race when its pose fit is
+#: this many times, and this many mm, farther from the scan than the nearer one's.
+RACE_DROP_RATIO, RACE_DROP_MM = 2.0, 3.0
 #: Codes drawn at a time by :meth:`Pipeline.samples`; the first block is exactly
 #: ``model.sample(min(n, block), seed)``.
 SAMPLE_BLOCK = 256
@@ -222,7 +225,7 @@ class Pipeline:
         return self
 
     def fit_scan(self, skin: np.ndarray, progress=None, unpose: bool | None = None,
-                 keep=None) -> ScanFit:
+                 keep=None, race=None) -> ScanFit:
         """The fit of one scan (23752, 3) m, before any edit or post-processing.
 
         With ``unpose`` (default: the pipeline's) the scan is fitted both as it stands and in
@@ -232,7 +235,10 @@ class Pipeline:
         fit is the better one. The fit as it stands is first made without the fast method's
         extension, which it takes where it skips the pose step or where the standing fit is
         not far the better (:data:`KEEP_EXTENSION_BELOW`; ``keep_extended`` in the report).
-        ``keep``: that first fit, when made already (``self.fitter(skin, extend=False)``)."""
+        ``keep``: that first fit, when made already (``self.fitter(skin, extend=False)``);
+        ``race``: the pose step's start, when made already (an
+        :class:`~tailorme.register.unpose.UnposeRace` of this skin and sex; its seconds are
+        the caller's to count)."""
         say = progress or (lambda step: None)
         t0 = time.perf_counter()
         skin = np.asarray(skin)
@@ -262,8 +268,9 @@ class Pipeline:
 
         say("pose")
         t1 = time.perf_counter()
-        u = unpose_skin(np.asarray(skin, dtype=np.float64), self.template, self.model.sex)
-        pose_s = time.perf_counter() - t1
+        u = race.finish() if race is not None else \
+            unpose_skin(np.asarray(skin, dtype=np.float64), self.template, self.model.sex)
+        pose_s = time.perf_counter() - t1 + (race.seconds if race is not None else 0.0)
         say("fit")
         standing = self.fitter(u.skin)
         err = {"keep": kept,
@@ -411,19 +418,27 @@ class EitherSex:
     the better of those is within its pipeline's ``unpose_above_mm`` outside E, that sex is
     kept and only its fit goes on (as one pipeline would: no pose step); otherwise both
     fits go on to the end, the pose step included, and the lower mean skin error outside E
-    wins. Measured on 34 bodies, 16 men and 18 women: 15 synthetic Anny bodies in template
+    wins. The two pose steps first race (:func:`~tailorme.register.unpose.race_unpose`):
+    where one posable body's pose fit ends :data:`RACE_DROP_RATIO` times and
+    :data:`RACE_DROP_MM` farther from the scan than the other's, its pose step stops there
+    and that sex keeps only its fit as the scan stands (extended where it could still win).
+    On the 44 bodies below that stopped the other pose step on 31 (the right sex's race
+    distance was 0.1-15 mm, the other's 2.4-121 times as far; once, on arms raised 150
+    degrees, the right one was the farther, 54.5 against 52.6 mm, and both went on) and
+    left every pick and fit bit for bit as before, the pick 2.53 -> 1.84 s (median, warm). Measured on 34 bodies, 16 men and 18 women: 15 synthetic Anny bodies in template
     topology (arms from hanging to overhead, one up and one down, elbows bent 60-90
     degrees, Anny's heaviest), two registered raw scans, 3 open-v1 and 12 real-v2
     population skins, and two raw scans registered once per sex: the right model every
     time, 1.1-8.9 mm nearer than the other outside E, and on the 12 bodies of
     ``bench/out_of_population.py --models auto`` 1.4-9.4 mm (the wrong model's pose fit ended
     6.8-15.6 mm from the skin, the right one's 0.1-3.1 mm). The price: a second fit as the
-    scan stands and, where the pose step is due, a second pose step and standing fit (a
-    posed scan's cold ``tailorme fit`` 2.6 -> 4.0 s on 2 cores in a fast spell, 3.8 -> 6.2 s in
-    a slow one; ``seconds["other_sex"]`` of
-    the :class:`Outcome`). :attr:`Outcome.sex` holds the pick, both errors and the rule;
-    where the better model fitted within 5 mm as the scan stands, the other's error is that
-    of its first, unextended fit."""
+    scan stands and, where the pose step is due, a second pose fit's race, or where the
+    races are close a second pose step and standing fit (``seconds["other_sex"]`` of the
+    :class:`Outcome`; a posed man's cold ``tailorme fit``: the other sex 1.5-1.8 s before
+    the race, 0.6-0.7 s with it, 4.0-4.5 s in all against 4.9-5.6 s, 2 cores, 3 alternated
+    runs). :attr:`Outcome.sex` holds the pick, both errors and the rule; where the better
+    model fitted within 5 mm as the scan stands, or the other's pose step stopped after its
+    race, the other's error is that of its fit as the scan stands (first, unextended)."""
 
     def __init__(self, pipelines: dict):
         if sorted(pipelines) != ["female", "male"]:
@@ -465,6 +480,7 @@ class EitherSex:
         kept = {k: fit_errors_mm(r.layers[0].skin, r.target[0], self.template)["outside_e"]
                 for k, r in keeps.items()}
         near = [k for k, e in kept.items() if e <= pipes[k].unpose_above_mm]
+        race_s = {}  # seconds of each pose fit's race, where they raced
         if near and len(kept) == len(pipes):
             best = min(near, key=kept.get)
             fits = {best: pipes[best].fit_scan(skins[best], say, first[best],
@@ -474,12 +490,40 @@ class EitherSex:
             errors = {**{k: round(e, 3) for k, e in kept.items()},
                       best: round(fits[best].error_mm, 3)}
         else:
-            fits = {k: p.fit_scan(skins[k], say, first[k], keep=keeps.get(k))
-                    for k, p in pipes.items()}
-            rule = "both models fitted to the end; the lower error outside E"
-            errors = {k: round(f.error_mm, 3) for k, f in fits.items()}
+            races = {}
+            if len(kept) == len(pipes):  # both pose steps are due: their pose fits race first
+                from ..register.unpose import race_unpose
+
+                say("pose")
+                for k, p in pipes.items():
+                    races[k] = race_unpose(np.asarray(skins[k], dtype=np.float64),
+                                           self.template, p.model.sex)
+                    race_s[k] = races[k].seconds
+            d = {k: r.distance_mm for k, r in races.items()}
+            lead = min(d, key=d.get) if d else None
+            other = next((k for k in pipes if k != lead), None)
+            if lead and d[other] >= RACE_DROP_RATIO * d[lead] \
+                    and d[other] - d[lead] >= RACE_DROP_MM:
+                fits = {lead: pipes[lead].fit_scan(skins[lead], say, True, keep=keeps[lead],
+                                                   race=races[lead])}
+                # the other's fit as the scan stands, extended, where it could still win
+                # (as fit_scan extends its own: KEEP_EXTENSION_BELOW)
+                if fits[lead].error_mm >= KEEP_EXTENSION_BELOW * kept[other]:
+                    fits[other] = pipes[other].fit_scan(skins[other], say, False)
+                rule = (f"the {lead} posable body's pose fit came {d[other] / d[lead]:.1f} "
+                        f"times nearer the scan ({d[lead]:.1f} against {d[other]:.1f} mm "
+                        f"after its race): only its pose step went on; the lower error "
+                        f"outside E")
+                errors = {other: round(kept[other], 3),
+                          **{k: round(f.error_mm, 3) for k, f in fits.items()}}
+            else:
+                fits = {k: p.fit_scan(skins[k], say, first[k], keep=keeps.get(k),
+                                      race=races.get(k)) for k, p in pipes.items()}
+                rule = "both models fitted to the end; the lower error outside E"
+                errors = {k: round(f.error_mm, 3) for k, f in fits.items()}
         chosen = min(fits, key=lambda k: fits[k].error_mm)
-        fitted = replace(fits[chosen], seconds=fits[chosen].seconds + keep_s.get(chosen, 0.0))
+        fitted = replace(fits[chosen], seconds=fits[chosen].seconds + keep_s.get(chosen, 0.0)
+                         + race_s.get(chosen, 0.0))
         return chosen, fitted, {"chosen": chosen, "fit_error_outside_e_mm": errors,
                                 "rule": rule}
 
