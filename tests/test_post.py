@@ -110,7 +110,10 @@ def test_chain_ends_inside_whatever_the_decode(template, mean, no_resolve, case)
     res = no_resolve(bad)
     assert res.report.final_intersections > 0
     # a second round unless the first stalled (it would stall again)
-    assert res.report.stalled or res.fallback_report.final_intersections > 0
+    if res.report.stalled:
+        assert res.fallback_report is None
+    else:
+        assert res.fallback_report.final_intersections > 0
     assert res.last_resort is not None and res.last_resort.converged
     assert res.seconds["last_resort"] > 0
     _both_checks(template, res)

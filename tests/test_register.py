@@ -471,7 +471,7 @@ def test_fit_with_sex_auto_takes_the_male_model_for_a_posed_man(tmp_path, templa
     doc = json.loads((tmp_path / "f.json").read_text())
     sex = doc["sex"]
     assert sex["chosen"] == "male" and doc["model"].split("/")[-1] == "male.safetensors", sex
-    assert "male posable body's pose fit came" in sex["rule"], sex
+    assert sex["rule"].startswith("the male posable body's pose fit came"), sex
     assert doc["pose"]["chosen"] == "standing"
     err = sex["fit_error_outside_e_mm"]
     assert err["male"] == round(doc["fit_error_mm"]["outside_e"], 3) < 5.0 < err["female"]

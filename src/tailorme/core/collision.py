@@ -176,7 +176,8 @@ class CollisionConfig:
         within ~10 cm), the rest stays put; ``None`` solves for the whole layer.
     patience : stop once the crossings (pairs and outside vertices) have not reached a new
         low in this many outer iterations and were on average :data:`STALL_RISE` times that
-        low since (``None``: run to ``max_outer``; ours, not the paper's). Where the fixed
+        low since (``None``, the default: run to ``max_outer``; ours, not the paper's; the
+        post-processing chain uses 6, ``tailorme.shape.post.POST_COLLISION``). Where the fixed
         layer passes through itself (a hanging arm's skin through the torso's) no wrap
         clears it: the count rises again from its low and wanders for all 30 iterations (and
         for 30 more of the second round). A resolve that clears can also sit at a few
@@ -194,7 +195,7 @@ class CollisionConfig:
     check_outside: bool = True
     settle: float | bool = True
     active_rings: int | None = 15
-    patience: int | None = 6
+    patience: int | None = None
 
     def __post_init__(self):
         if self.mode not in MODES:

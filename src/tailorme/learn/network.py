@@ -8,7 +8,8 @@ Network (:class:`TailorMeNet`, the reference ``AE`` layout of SpiralNet++):
 * input (B, 37143, 3) metres, normalised per coordinate by the training mean / std (buffers
   ``x_mean``, ``x_std``, set with :meth:`TailorMeNet.set_statistics`);
 * encoder: for level l = 0..3, SpiralConv (channels [32, 32, 32, 64]) -> ELU -> down-sample
-  (evaluated only at the vertices the down-sampling keeps, a selection); flatten; Linear(n_4 * 64 -> 96) split into z_skel (48) and z_soft (48);
+  (evaluated only at the vertices the down-sampling keeps, a selection); flatten;
+  Linear(n_4 * 64 -> 96) split into z_skel (48) and z_soft (48);
 * code (103) = [z_skel, m_skel (3), z_soft, m_soft (4)] (:mod:`tailorme.learn.latent`), the seven
   measurements (metres, :data:`tailorme.core.measure.MEASUREMENTS` order) z-scored by the buffers
   ``m_mean``, ``m_std``;
@@ -174,7 +175,7 @@ def row_mix(index: torch.Tensor, weight: torch.Tensor | None, n_in: int) -> RowM
     int64, ``weight`` (n, k), None for ones) over ``n_in`` input rows."""
     n, k = index.shape
     crow = torch.arange(0, n * k + 1, k, dtype=torch.long, device=index.device)
-    values = (torch.ones(n * k, device=index.device) if weight is None
+    values = (torch.ones(n * k, dtype=torch.float32, device=index.device) if weight is None
               else weight.reshape(-1).to(torch.float32))
     m = _csr(crow, index.reshape(-1), values, (n, n_in))
     with warnings.catch_warnings():
@@ -205,7 +206,7 @@ def _mixes(x: torch.Tensor, mix: RowMix | None) -> bool:
     """Whether to evaluate a gather + sum as ``mix``: on CPU, in float32, for batches of at
     most :data:`CSR_MAX_BATCH` (the fits; training keeps the gather form)."""
     return (mix is not None and x.device.type == "cpu" and x.dtype == torch.float32
-            and x.shape[0] <= CSR_MAX_BATCH)
+            and 0 < x.shape[0] <= CSR_MAX_BATCH)
 
 
 def projected_index(spiral: torch.Tensor) -> torch.Tensor:

@@ -243,7 +243,7 @@ class Fitter:
         self._fit_plan = model.decode_plan(N_WRAP + self._rows)
         # an encoder pass reads the decoded wrap and, for its translation, the skin outside E
         # at the vertices of hierarchy level PASS_LEVEL (module notes)
-        skin = model.level_rows(PASS_LEVEL)
+        skin = model.level_rows(min(PASS_LEVEL, len(model.net.down)))
         skin = skin[skin >= N_WRAP] - N_WRAP
         self._pass_skin = skin[outside[skin]]
         self._pass_plan = model.decode_plan(np.r_[np.arange(N_WRAP), N_WRAP + self._pass_skin])

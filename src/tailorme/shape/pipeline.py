@@ -237,10 +237,10 @@ class Pipeline:
         not far the better (:data:`KEEP_EXTENSION_BELOW`; ``keep_extended`` in the report).
         ``keep``: that first fit, when made already (``self.fitter(skin, extend=False)``);
         ``race``: the pose step's start, when made already (an
-        :class:`~tailorme.register.unpose.UnposeRace` of this skin and sex; its seconds are
-        the caller's to count)."""
+        :class:`~tailorme.register.unpose.UnposeRace` of this skin and sex; its seconds count
+        in the pose step's and the fit's)."""
         say = progress or (lambda step: None)
-        t0 = time.perf_counter()
+        t0 = time.perf_counter() - (race.seconds if race is not None else 0.0)
         skin = np.asarray(skin)
 
         def outside_e(res):  # a fit of the scan as it stands: its error outside E, mm
@@ -422,10 +422,14 @@ class EitherSex:
     where one posable body's pose fit ends :data:`RACE_DROP_RATIO` times and
     :data:`RACE_DROP_MM` farther from the scan than the other's, its pose step stops there
     and that sex keeps only its fit as the scan stands (extended where it could still win).
-    On the 44 bodies below that stopped the other pose step on 31 (the right sex's race
-    distance was 0.1-15 mm, the other's 2.4-121 times as far; once, on arms raised 150
+    On 44 bodies in template topology (Anny bodies with the arms from hanging to raised 150
+    degrees, elbows bent, Anny's heaviest, an asymmetric pose; two registered raw scans, 15
+    population skins, 12 of them real-v2) that stopped the other pose step on 31 (the right sex's race distance was
+    0.1-15 mm, the other's 2.4-121 times as far; once, on arms raised 150
     degrees, the right one was the farther, 54.5 against 52.6 mm, and both went on) and
-    left every pick and fit bit for bit as before, the pick 2.53 -> 1.84 s (median, warm). Measured on 34 bodies, 16 men and 18 women: 15 synthetic Anny bodies in template
+    left every pick and fit bit for bit as before, the pick 2.53 -> 1.84 s (median, warm).
+
+    Measured on 34 bodies, 16 men and 18 women: 15 synthetic Anny bodies in template
     topology (arms from hanging to overhead, one up and one down, elbows bent 60-90
     degrees, Anny's heaviest), two registered raw scans, 3 open-v1 and 12 real-v2
     population skins, and two raw scans registered once per sex: the right model every
@@ -438,7 +442,8 @@ class EitherSex:
     the race, 0.6-0.7 s with it, 4.0-4.5 s in all against 4.9-5.6 s, 2 cores, 3 alternated
     runs). :attr:`Outcome.sex` holds the pick, both errors and the rule; where the better
     model fitted within 5 mm as the scan stands, or the other's pose step stopped after its
-    race, the other's error is that of its fit as the scan stands (first, unextended)."""
+    race, the other's error is that of its fit as the scan stands (first, unextended; extended
+    where it could still have won after a race)."""
 
     def __init__(self, pipelines: dict):
         if sorted(pipelines) != ["female", "male"]:
@@ -480,7 +485,6 @@ class EitherSex:
         kept = {k: fit_errors_mm(r.layers[0].skin, r.target[0], self.template)["outside_e"]
                 for k, r in keeps.items()}
         near = [k for k, e in kept.items() if e <= pipes[k].unpose_above_mm]
-        race_s = {}  # seconds of each pose fit's race, where they raced
         if near and len(kept) == len(pipes):
             best = min(near, key=kept.get)
             fits = {best: pipes[best].fit_scan(skins[best], say, first[best],
@@ -498,7 +502,6 @@ class EitherSex:
                 for k, p in pipes.items():
                     races[k] = race_unpose(np.asarray(skins[k], dtype=np.float64),
                                            self.template, p.model.sex)
-                    race_s[k] = races[k].seconds
             d = {k: r.distance_mm for k, r in races.items()}
             lead = min(d, key=d.get) if d else None
             other = next((k for k in pipes if k != lead), None)
@@ -509,8 +512,14 @@ class EitherSex:
                 # the other's fit as the scan stands, extended, where it could still win
                 # (as fit_scan extends its own: KEEP_EXTENSION_BELOW)
                 if fits[lead].error_mm >= KEEP_EXTENSION_BELOW * kept[other]:
-                    fits[other] = pipes[other].fit_scan(skins[other], say, False)
-                rule = (f"the {lead} posable body's pose fit came {d[other] / d[lead]:.1f} "
+                    t1 = time.perf_counter()
+                    ext = pipes[other].fitter.extend(keeps[other], skins[other])
+                    err = fit_errors_mm(ext.layers[0].skin, ext.target[0],
+                                        self.template)["outside_e"]
+                    fits[other] = ScanFit(ext, error_mm=err,
+                                          seconds=time.perf_counter() - t1)
+                ratio = d[other] / max(d[lead], 1e-9)
+                rule = (f"the {lead} posable body's pose fit came {ratio:.1f} "
                         f"times nearer the scan ({d[lead]:.1f} against {d[other]:.1f} mm "
                         f"after its race): only its pose step went on; the lower error "
                         f"outside E")
@@ -522,8 +531,7 @@ class EitherSex:
                 rule = "both models fitted to the end; the lower error outside E"
                 errors = {k: round(f.error_mm, 3) for k, f in fits.items()}
         chosen = min(fits, key=lambda k: fits[k].error_mm)
-        fitted = replace(fits[chosen], seconds=fits[chosen].seconds + keep_s.get(chosen, 0.0)
-                         + race_s.get(chosen, 0.0))
+        fitted = replace(fits[chosen], seconds=fits[chosen].seconds + keep_s.get(chosen, 0.0))
         return chosen, fitted, {"chosen": chosen, "fit_error_outside_e_mm": errors,
                                 "rule": rule}
 

@@ -90,9 +90,9 @@ SIDES = ("wrap", "skin", "none")
 #: Cycles of the last resort (:meth:`PostProcessor._last_resort`) and how many of them
 #: resolve the wrap again after smoothing the skin (the resolve is its costly part).
 LAST_RESORT_CYCLES, RESOLVED_CYCLES = 8, 2
-#: The resolver settings of the chain: the paper's, stopping as soon as nothing crosses (or
-#: once the crossings stall, ``CollisionConfig.patience``).
-POST_COLLISION = CollisionConfig(settle=False)
+#: The resolver settings of the chain (and of an edit's wrap fix): the paper's, stopping as
+#: soon as nothing crosses, or once the crossings stall (``CollisionConfig.patience``).
+POST_COLLISION = CollisionConfig(settle=False, patience=6)
 
 
 @dataclass(frozen=True)
@@ -108,8 +108,8 @@ class PostConfig:
     population, 0.5-0.8 s); the population build settles the colliding vertices to the full
     2.5 mm depth instead (13-17 iterations, 1.5-1.9 s).
     ``fallback``: a resolve that leaves crossings gets a second, wrap-side round (unless it
-    was a wrap-side one that stalled: ``patience`` of the resolver), then the last resort (:meth:`PostProcessor._last_resort`: closest-point projection onto the skin's
-    inner offset, the offending region replaced by that offset or shrunk towards a deep
+    was a wrap-side one that stalled: ``patience`` of the resolver), then the last resort
+    (:meth:`PostProcessor._last_resort`: closest-point projection onto the skin's inner offset, the offending region replaced by that offset or shrunk towards a deep
     point, :func:`~tailorme.core.collision.enforce_inside`, and where the skin passes
     through itself the skin smoothed there first), which ends with no crossing and every
     wrap vertex inside; E vertices of the full wrap outside the skin get their shrink
