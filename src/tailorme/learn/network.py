@@ -170,18 +170,19 @@ class RowMix:
         return self
 
 
-def row_mix(index: torch.Tensor, weight: torch.Tensor | None, n_in: int) -> RowMix:
+def row_mix(index: torch.Tensor, weight: torch.Tensor | None, n_in: int,
+            transpose: tuple | None = None) -> RowMix:
     """The :class:`RowMix` of ``y_v = sum_k weight[v, k] x[index[v, k]]`` (``index`` (n, k)
-    int64, ``weight`` (n, k), None for ones) over ``n_in`` input rows."""
+    int64, ``weight`` (n, k), None for ones) over ``n_in`` input rows; ``transpose``: the
+    :func:`transpose_csr` of ``index`` when built already (its rows are M^T's)."""
     n, k = index.shape
     crow = torch.arange(0, n * k + 1, k, dtype=torch.long, device=index.device)
     values = (torch.ones(n * k, dtype=torch.float32, device=index.device) if weight is None
               else weight.reshape(-1).to(torch.float32))
-    m = _csr(crow, index.reshape(-1), values, (n, n_in))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        mt = m.t().to_sparse_csr()
-    return RowMix(m, mt)
+    t_crow, t_col = transpose_csr(index, n_in) if transpose is None else transpose
+    # entry p = v * k + j of the flat index sits in row index[v, j] of M^T, column v
+    return RowMix(_csr(crow, index.reshape(-1), values, (n, n_in)),
+                  _csr(t_crow, t_col // k, values[t_col], (n_in, n)))
 
 
 class _Mix(torch.autograd.Function):
@@ -298,10 +299,10 @@ def _plan_tables(spiral: torch.Tensor, n_read: int, projected: bool, cpu: bool) 
     (the same tables as the full layer's, so the rows are bit for bit the full layer's)."""
     if not projected:
         return ConvTables(spiral, transpose_csr(spiral, n_read))
-    index = projected_index(spiral)
-    return ConvTables(spiral, None, (index, *transpose_csr(index, n_read * spiral.shape[1])),
-                      row_mix(index.reshape(spiral.shape), None, n_read * spiral.shape[1])
-                      if cpu else None)
+    index, n_in = projected_index(spiral), n_read * spiral.shape[1]
+    tr = transpose_csr(index, n_in)
+    return ConvTables(spiral, None, (index, *tr),
+                      row_mix(index.reshape(spiral.shape), None, n_in, tr) if cpu else None)
 
 
 @dataclass(frozen=True, eq=False)
@@ -357,7 +358,7 @@ class SpiralConv(nn.Module):
             return ConvTables(self.spiral, (self.t_crow, self.t_col))
         if self._mix is None and self.spiral.device.type == "cpu":
             self._mix = row_mix(self.p_index.reshape(self.spiral.shape), None,
-                                len(self.p_crow) - 1)
+                                len(self.p_crow) - 1, (self.p_crow, self.p_col))
         return ConvTables(self.spiral, (self.t_crow, self.t_col),
                           (self.p_index, self.p_crow, self.p_col), self._mix)
 
@@ -392,7 +393,8 @@ class Up(nn.Module):
 
     def tables(self) -> "UpTables":
         if self._mix is None and self.index.device.type == "cpu":
-            self._mix = row_mix(self.index, self.weight, len(self.t_crow) - 1)
+            self._mix = row_mix(self.index, self.weight, len(self.t_crow) - 1,
+                                (self.t_crow, self.t_col))
         return UpTables(self.index, self.weight, (self.t_crow, self.t_col), self._mix)
 
     def forward(self, x, tables: "UpTables | None" = None):
@@ -553,9 +555,8 @@ class TailorMeNet(nn.Module):
             dec = self.dec[l]
             conv[l] = _plan_tables(local, len(read), dec.out_channels < dec.in_channels, cpu)
             need, local = _renumber(self.up[l].index[read])
-            w = self.up[l].weight[read]
-            up[l] = UpTables(local, w, transpose_csr(local, len(need)),
-                             row_mix(local, w, len(need)) if cpu else None)
+            w, tr = self.up[l].weight[read], transpose_csr(local, len(need))
+            up[l] = UpTables(local, w, tr, row_mix(local, w, len(need), tr) if cpu else None)
         top = None if len(need) == self.n_coarse else need
         return DecodePlan(rows, top, tuple(up), tuple(conv), out)
 
