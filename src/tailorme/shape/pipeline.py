@@ -72,6 +72,12 @@ def fit_errors_mm(decoded_skin: np.ndarray, scan: np.ndarray, template) -> dict[
     return out
 
 
+def outside_e_mm(res, template) -> float:
+    """Mean skin error outside E (mm) of a fit of a scan as it stands (a
+    :class:`~tailorme.shape.fit.FitResult` of one scan: its decode against its target)."""
+    return fit_errors_mm(res.layers[0].skin, res.target[0], template)["outside_e"]
+
+
 def quality(post: PostResult, fit_errors: dict | None = None,
             max_fit_error_mm: float = MAX_FIT_ERROR_MM) -> dict:
     """``{"thresholds", "figures", "passed", "problems"}`` of one body: no skin/wrap crossing,
@@ -243,23 +249,20 @@ class Pipeline:
         t0 = time.perf_counter() - (race.seconds if race is not None else 0.0)
         skin = np.asarray(skin)
 
-        def outside_e(res):  # a fit of the scan as it stands: its error outside E, mm
-            return fit_errors_mm(res.layers[0].skin, res.target[0], self.template)["outside_e"]
-
         def done(res, err, u=None, pose_s=0.0, report=None):
             return ScanFit(res, u, pose_s, report, err, time.perf_counter() - t0)
 
         say("fit")
         if not (self.unpose if unpose is None else unpose):
             res = self.fitter(skin)
-            return done(res, outside_e(res))
+            return done(res, outside_e_mm(res, self.template))
         # the extension (Fitter) of the fit as it stands waits for the pose step's outcome
         keep = self.fitter(skin, extend=False) if keep is None else keep
-        kept = outside_e(keep)
+        kept = outside_e_mm(keep, self.template)
         if kept <= self.unpose_above_mm:
             extended = self.fitter.extend(keep, skin)  # (``keep`` itself where none is due)
             if extended is not keep:
-                keep, kept = extended, outside_e(extended)
+                keep, kept = extended, outside_e_mm(extended, self.template)
             return done(keep, kept, report={
                 "chosen": "keep", "fit_error_outside_e_mm": {"keep": kept},
                 "skipped": f"the fit as it stands is within {self.unpose_above_mm:g} mm "
@@ -280,7 +283,7 @@ class Pipeline:
         extended = err["standing"] >= KEEP_EXTENSION_BELOW * err["keep"]
         if extended:  # the extension might make the fit as it stands the better one
             keep = self.fitter.extend(keep, skin)
-            err["keep"] = outside_e(keep)
+            err["keep"] = outside_e_mm(keep, self.template)
         pick = "standing" if err["standing"] < err["keep"] else "keep"
         report = {**u.report, "chosen": pick, "fit_error_outside_e_mm": err,
                   "keep_extended": bool(extended)}
@@ -482,8 +485,7 @@ class EitherSex:
                 t0 = time.perf_counter()
                 keeps[k] = p.fitter(skins[k], extend=False)
                 keep_s[k] = time.perf_counter() - t0
-        kept = {k: fit_errors_mm(r.layers[0].skin, r.target[0], self.template)["outside_e"]
-                for k, r in keeps.items()}
+        kept = {k: outside_e_mm(r, self.template) for k, r in keeps.items()}
         near = [k for k, e in kept.items() if e <= pipes[k].unpose_above_mm]
         if near and len(kept) == len(pipes):
             best = min(near, key=kept.get)
@@ -494,35 +496,17 @@ class EitherSex:
             errors = {**{k: round(e, 3) for k, e in kept.items()},
                       best: round(fits[best].error_mm, 3)}
         else:
-            races = {}
-            if len(kept) == len(pipes):  # both pose steps are due: their pose fits race first
-                from ..register.unpose import race_unpose
-
-                say("pose")
-                for k, p in pipes.items():
-                    races[k] = race_unpose(np.asarray(skins[k], dtype=np.float64),
-                                           self.template, p.model.sex)
+            races = self._races(skins, say) if len(kept) == len(pipes) else {}
             d = {k: r.distance_mm for k, r in races.items()}
             lead = min(d, key=d.get) if d else None
-            other = next((k for k in pipes if k != lead), None)
+            other = next(k for k in pipes if k != lead) if lead else None
             if lead and d[other] >= RACE_DROP_RATIO * d[lead] \
                     and d[other] - d[lead] >= RACE_DROP_MM:
-                fits = {lead: pipes[lead].fit_scan(skins[lead], say, True, keep=keeps[lead],
-                                                   race=races[lead])}
-                # the other's fit as the scan stands, extended, where it could still win
-                # (as fit_scan extends its own: KEEP_EXTENSION_BELOW)
-                if fits[lead].error_mm >= KEEP_EXTENSION_BELOW * kept[other]:
-                    t1 = time.perf_counter()
-                    ext = pipes[other].fitter.extend(keeps[other], skins[other])
-                    err = fit_errors_mm(ext.layers[0].skin, ext.target[0],
-                                        self.template)["outside_e"]
-                    fits[other] = ScanFit(ext, error_mm=err,
-                                          seconds=time.perf_counter() - t1)
-                ratio = d[other] / max(d[lead], 1e-9)
-                rule = (f"the {lead} posable body's pose fit came {ratio:.1f} "
-                        f"times nearer the scan ({d[lead]:.1f} against {d[other]:.1f} mm "
-                        f"after its race): only its pose step went on; the lower error "
-                        f"outside E")
+                fits = self._lead_only(lead, other, skins, keeps, kept, races[lead], say)
+                rule = (f"the {lead} posable body's pose fit came "
+                        f"{d[other] / max(d[lead], 1e-9):.1f} times nearer the scan "
+                        f"({d[lead]:.1f} against {d[other]:.1f} mm after its race): only its "
+                        f"pose step went on; the lower error outside E")
                 errors = {other: round(kept[other], 3),
                           **{k: round(f.error_mm, 3) for k, f in fits.items()}}
             else:
@@ -534,6 +518,28 @@ class EitherSex:
         fitted = replace(fits[chosen], seconds=fits[chosen].seconds + keep_s.get(chosen, 0.0))
         return chosen, fitted, {"chosen": chosen, "fit_error_outside_e_mm": errors,
                                 "rule": rule}
+
+    def _races(self, skins: dict, say) -> dict:
+        """``{sex: UnposeRace}``: each posable body's pose fit to its skin, up to its race."""
+        from ..register.unpose import race_unpose
+
+        say("pose")
+        return {k: race_unpose(np.asarray(skins[k], dtype=np.float64), self.template,
+                               p.model.sex) for k, p in self.pipelines.items()}
+
+    def _lead_only(self, lead, other, skins, keeps, kept, race, say) -> dict:
+        """``{sex: ScanFit}`` where only ``lead``'s pose step goes on (from its ``race``):
+        its whole fit, and ``other``'s fit as the scan stands, extended where it could still
+        win (as :meth:`Pipeline.fit_scan` extends its own: :data:`KEEP_EXTENSION_BELOW`)."""
+        pipes = self.pipelines
+        fits = {lead: pipes[lead].fit_scan(skins[lead], say, True, keep=keeps[lead],
+                                           race=race)}
+        if fits[lead].error_mm >= KEEP_EXTENSION_BELOW * kept[other]:
+            t1 = time.perf_counter()
+            ext = pipes[other].fitter.extend(keeps[other], skins[other])
+            fits[other] = ScanFit(ext, error_mm=outside_e_mm(ext, self.template),
+                                  seconds=time.perf_counter() - t1)
+        return fits
 
     def _picked(self, oc: Outcome, report: dict, fitted: ScanFit, t0: float) -> Outcome:
         """``oc`` with the pick's report and ``seconds["other_sex"]``: the other model's
