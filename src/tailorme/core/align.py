@@ -275,9 +275,9 @@ def align_skin(skin: np.ndarray, template: Template, *, name: str = "skin",
     stray = stray_vertices(xc, template, edge_broken)
     body = np.setdiff1d(np.arange(N_SKIN), stray)
     if len(stray):  # out of the height, the up axis and the checks; refused when far away
-        core = xc[body] - _centroid(xc[body])
-        reach = float(np.linalg.norm(core, axis=1).max())
-        away = float(np.linalg.norm(xc[stray] - _centroid(xc[body]), axis=1).max())
+        middle = _centroid(xc[body])
+        reach = float(np.linalg.norm(xc[body] - middle, axis=1).max())
+        away = float(np.linalg.norm(xc[stray] - middle, axis=1).max())
         if not reach > 1e-12:
             raise InvalidInputError(f"{name}: all vertices but {len(stray)} coincide (not a "
                                     f"body)")
